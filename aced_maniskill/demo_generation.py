@@ -1,0 +1,127 @@
+"""Recording the straight-line expert into ManiSkill trajectory files.
+
+Attempts are identified by their episode seed. Every attempt is recorded (through
+ManiSkill's `RecordEpisode`) into part files, then `select_demos` copies the first N
+successful ones, in seed order, into the output file. So the demos depend on `--seed`
+only, not on the backend's batch size or the number of worker processes.
+"""
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+
+from mani_skill.utils import gym_utils
+from mani_skill.utils.io_utils import dump_json, load_json
+from mani_skill.utils.wrappers.record import RecordEpisode
+
+import aced_maniskill  # noqa: F401  (registers the tasks)
+from aced_maniskill.demos import trajectory_paths
+from aced_maniskill.expert import StraightLineExpert
+
+SOURCE_DESC = (
+    "ACED straight-line expert: straight Cartesian lines above the object, down to it, grasp, lift, "
+    "over the goal, onto the goal (stacking: base cube first, then the top cube)"
+)
+
+
+def env_kwargs_for(control_mode: str, sim_backend: str) -> dict:
+    # What the json's env_info records: enough for ManiSkill's replay tool to rebuild the env.
+    return dict(obs_mode="state", control_mode=control_mode, reward_mode="sparse", sim_backend=sim_backend)
+
+
+def record_attempts(
+    env_id: str, seeds: Sequence[int], part_path: str, control_mode: str = "pd_ee_delta_pos",
+    sim_backend: str = "cpu", num_envs: int = 1,
+) -> list[tuple[int, bool]]:
+    """Run the expert once per seed, `num_envs` at a time, recording every attempt.
+
+    Returns (seed, success) per attempt, in the order they lie in the part file.
+    """
+    part_path = Path(part_path)
+    kwargs = env_kwargs_for(control_mode, sim_backend)
+    env = gym.make(env_id, num_envs=num_envs, **kwargs)
+    max_steps = gym_utils.find_max_episode_steps_value(env)
+    env = RecordEpisode(
+        env, str(part_path.parent), trajectory_name=part_path.stem, save_video=False,
+        save_on_reset=False, source_type="motionplanning", source_desc=SOURCE_DESC,
+    )
+    base = env.unwrapped
+    expert = StraightLineExpert.for_env(base)
+    results = []
+    for start in range(0, len(seeds), num_envs):
+        batch = list(seeds[start : start + num_envs])
+        # The last batch may be short: pad with repeats and record only the real ones.
+        padded = batch + [batch[-1]] * (num_envs - len(batch))
+        if start > 0:
+            # Drop what envs recorded after their episode ended, so each next trajectory starts at its reset.
+            env.flush_trajectory(save=False)
+        env.reset(seed=padded if num_envs > 1 else padded[0])
+        expert.reset()
+        done = torch.zeros(num_envs, dtype=torch.bool, device=base.device)
+        success = torch.zeros(num_envs, dtype=torch.bool, device=base.device)
+        finished_order = []
+        for _ in range(max_steps):
+            _, _, terminated, truncated, info = env.step(expert.act())
+            newly = (terminated | truncated) & ~done
+            if newly.any():
+                ids = newly.nonzero().flatten()
+                success[ids] = info["success"][ids]
+                done |= newly
+                real = [int(i) for i in ids if int(i) < len(batch)]
+                env.flush_trajectory(env_idxs_to_flush=real, save=True)
+                finished_order += real
+            if done.all():
+                break
+        results += [(batch[i], bool(success[i])) for i in finished_order]
+    env.close()
+    return results
+
+
+def select_demos(
+    parts: Sequence[tuple[str, list[tuple[int, bool]]]], out_path: str, num_demos: int,
+    keep_failures: bool, env_kwargs: dict,
+) -> dict:
+    """Copy the first `num_demos` successes (and, with keep_failures, the failures among them)
+    in seed order from the part files into `out_path`, written under a temporary name first."""
+    attempts = sorted(
+        (seed, ok, part, i) for part, results in parts for i, (seed, ok) in enumerate(results)
+    )
+    chosen, successes, used = [], 0, 0
+    for seed, ok, part, i in attempts:
+        if successes == num_demos:
+            break
+        used += 1
+        successes += ok
+        if ok or keep_failures:
+            chosen.append((part, i))
+    if successes < num_demos:
+        raise RuntimeError(f"the expert succeeded {successes} times, fewer than the {num_demos} demos asked for")
+
+    h5_out, json_out = trajectory_paths(out_path)
+    h5_tmp, json_tmp = h5_out.with_name(h5_out.stem + ".tmp.h5"), json_out.with_name(json_out.stem + ".tmp.json")
+    meta, episodes, lengths = None, [], []
+    with h5py.File(h5_tmp, "w") as out:
+        for new_id, (part, i) in enumerate(chosen):
+            part_json = load_json(trajectory_paths(part)[1])
+            meta = meta or part_json
+            ep = dict(part_json["episodes"][i])
+            with h5py.File(part, "r") as f:
+                f.copy(f"traj_{ep['episode_id']}", out, f"traj_{new_id}")
+            ep["episode_id"] = new_id
+            episodes.append(ep)
+            lengths.append(ep["elapsed_steps"])
+    meta = dict(meta)
+    meta["env_info"] = dict(meta["env_info"], env_kwargs=env_kwargs)
+    meta["episodes"] = episodes
+    dump_json(json_tmp, meta, indent=2)
+    os.replace(h5_tmp, h5_out)
+    os.replace(json_tmp, json_out)
+    return dict(
+        num_saved=len(episodes), attempts=used, successes=successes, success_rate=successes / used,
+        mean_length=float(np.mean(lengths)), max_length=int(np.max(lengths)),
+    )

@@ -1,0 +1,116 @@
+"""ACED's CurriculumRolloutWorker as a reset hook inside a ManiSkill task.
+
+`with_demo_resets(TaskEnv)` gives a subclass whose episode initialisation, for the envs
+being reset that are in a curriculum stage, replaces the task's own sample by a demo state
+from section C_e (Algorithm 2). It runs inside ManiSkill's `reset`, before the controllers
+are reset, so controller targets match the new state. With no demos loaded (the default)
+the task is unchanged.
+
+On GPU sim one reset of k envs is a fixed number of tensor operations. On CPU sim every
+worker process holds its own env and demos; the training process sets stages through
+`vector_env.call("set_curriculum_stages", ...)`.
+"""
+
+from typing import Optional, Sequence, Union
+
+import torch
+
+from mani_skill.utils import common, tree
+
+from aced_maniskill.curriculum import NORMAL_STAGE, check_demo_lengths, check_stages, sample_demo_starts
+from aced_maniskill.demos import DemoSet, check_state_layout, load_demos
+
+
+class DemoResetMixin:
+    """Put before a ManiSkill task class in the bases (see `with_demo_resets`)."""
+
+    _demos: Optional[DemoSet] = None
+
+    def load_curriculum_demos(
+        self, path: str, num_demos: Optional[int] = None, c_max: int = 5, traj_ids: Optional[Sequence[int]] = None
+    ) -> int:
+        """Load demos for curriculum resets and put every env in stage 1. Returns the demo count."""
+        demos = load_demos(
+            path,
+            env_id=self.spec.id if self.spec is not None else None,
+            control_mode=self.control_mode,
+            obs_mode=self.obs_mode,
+            num_demos=num_demos,
+            traj_ids=traj_ids,
+            load_actions=False,
+            device=self.device,
+        )
+        self.set_curriculum_demos(demos, c_max)
+        return demos.num_demos
+
+    def set_curriculum_demos(self, demos: DemoSet, c_max: int) -> None:
+        check_demo_lengths(demos.num_states, c_max)
+        check_state_layout(demos, self.get_state_dict(), source=f"demos for {demos.env_id}")
+        if demos.obs is None:
+            raise ValueError("curriculum resets need the demos' recorded observations (load_obs=True)")
+        self._demos = demos
+        self._c_max = c_max
+        self._stages = torch.ones(self.num_envs, dtype=torch.long, device=self.device)
+
+    def set_curriculum_stages(self, stages: Union[int, Sequence[int], torch.Tensor]) -> None:
+        """Stage per env: 1..C_max for curriculum resets, 0 for the task's own resets."""
+        if self._demos is None:
+            raise RuntimeError("load demos with load_curriculum_demos(...) before setting curriculum stages")
+        stages = torch.as_tensor(stages, dtype=torch.long, device=self.device).reshape(-1)
+        if stages.numel() == 1:
+            stages = stages.expand(self.num_envs)
+        if stages.numel() != self.num_envs:
+            raise ValueError(f"got {stages.numel()} curriculum stages for {self.num_envs} envs")
+        check_stages(stages, self._c_max)
+        self._stages = stages.clone()
+
+    def disable_curriculum(self) -> None:
+        self._demos = None
+
+    @property
+    def curriculum_stages(self) -> Optional[torch.Tensor]:
+        return None if self._demos is None else self._stages
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        super()._initialize_episode(env_idx, options)
+        self._episode_stage[env_idx] = NORMAL_STAGE
+        self._pending_demo_obs = None
+        if self._demos is None:
+            return
+        stages = self._stages[env_idx]
+        from_demo = stages != NORMAL_STAGE
+        env_ids, stages = env_idx[from_demo], stages[from_demo]
+        if len(env_ids) == 0:
+            return
+        demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max)
+        flat = self._demos.flat_index(demo_ids, indices)
+        self.scene.set_sim_state(self._demos.states_at(flat), env_ids)
+        self._episode_stage[env_ids] = stages
+        self._last_demo_start = (env_ids, demo_ids, indices)
+        # The observation must be the demo's: contact-based terms are stale until a sim step.
+        self._pending_demo_obs = (env_ids, self._demos.obs_at(flat))
+
+    def reset(self, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        if self._pending_demo_obs is not None:
+            env_ids, demo_obs = self._pending_demo_obs
+            tree.replace(obs, env_ids, common.to_tensor(demo_obs, device=self.device))
+            self._last_obs = obs
+            self._pending_demo_obs = None
+        return obs, info
+
+    def get_info(self):
+        info = super().get_info()
+        # The stage each env's current episode started in, so returns can be credited to it.
+        info["curriculum_stage"] = self._episode_stage.clone()
+        return info
+
+    def _load_scene(self, options: dict):
+        super()._load_scene(options)
+        self._episode_stage = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self._pending_demo_obs = None
+
+
+def with_demo_resets(task_cls: type) -> type:
+    """Class decorator: the task with ACED's demo-state reset hook (off until demos are loaded)."""
+    return type(task_cls.__name__, (DemoResetMixin, task_cls), {"__doc__": task_cls.__doc__, "__module__": task_cls.__module__})

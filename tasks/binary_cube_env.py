@@ -1,0 +1,105 @@
+"""What both binary cube tasks share: a Panda on ManiSkill's table scene, cameras,
+a reward that is exactly 1.0 on success and 0.0 otherwise, and grasp flags that
+are not fooled by contacts left over from the previous episode."""
+
+from typing import Any
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.envs.utils import randomization
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.building import actors
+from mani_skill.utils.scene_builder.table import TableSceneBuilder
+from mani_skill.utils.structs.pose import Pose
+
+CUBE_HALF_SIZE = 0.02
+SPAWN_HALF_SIZE = 0.1  # cubes and goals are sampled in [-0.1, 0.1]^2 on the table
+
+
+class BinaryCubeEnv(BaseEnv):
+    SUPPORTED_ROBOTS = ["panda"]
+    SUPPORTED_REWARD_MODES = ("sparse", "dense", "normalized_dense", "none")
+    SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "sensor_data", "rgb", "rgbd", "depth")
+    # Largest value compute_dense_reward returns (on success); normalised dense divides by it.
+    max_dense_reward = 1.0
+
+    def __init__(
+        self,
+        *args,
+        robot_uids="panda",
+        robot_init_qpos_noise=0.02,
+        goal_thresh=0.025,
+        control_mode="pd_ee_delta_pos",
+        **kwargs,
+    ):
+        self.robot_init_qpos_noise = robot_init_qpos_noise
+        self.goal_thresh = goal_thresh
+        self.cube_half_size = CUBE_HALF_SIZE
+        super().__init__(*args, robot_uids=robot_uids, control_mode=control_mode, **kwargs)
+
+    @property
+    def _default_sensor_configs(self):
+        pose = sapien_utils.look_at(eye=[0.3, 0, 0.6], target=[-0.1, 0, 0.1])
+        return [CameraConfig("base_camera", pose, 128, 128, np.pi / 2, 0.01, 100)]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at(eye=[0.6, 0.7, 0.6], target=[0.0, 0.0, 0.35])
+        return CameraConfig("render_camera", pose, 512, 512, 1, 0.01, 100)
+
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
+
+    def _load_table(self):
+        self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
+        self.table_scene.build()
+        # Contact forces are only refreshed by a physics step, so right after a reset
+        # they still describe the previous episode; grasp flags are masked until then.
+        self._contacts_stale = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+
+    def _build_cube(self, name: str, color, x: float):
+        return actors.build_cube(
+            self.scene,
+            half_size=self.cube_half_size,
+            color=color,
+            name=name,
+            initial_pose=sapien.Pose(p=[x, 0, self.cube_half_size]),
+        )
+
+    def _build_goal_site(self, name: str, color):
+        # Kinematic, so it is part of get_state_dict(): a saved env state carries its goal.
+        goal = actors.build_sphere(
+            self.scene,
+            radius=self.goal_thresh,
+            color=color,
+            name=name,
+            body_type="kinematic",
+            add_collision=False,
+            initial_pose=sapien.Pose(p=[0, 0, 1]),
+        )
+        self._hidden_objects.append(goal)
+        return goal
+
+    def _initialize_table(self, env_idx: torch.Tensor):
+        self.table_scene.initialize(env_idx)
+        self._contacts_stale[env_idx] = True
+
+    def _after_control_step(self):
+        self._contacts_stale[:] = False
+
+    def _is_grasping(self, actor) -> torch.Tensor:
+        return self.agent.is_grasping(actor) & ~self._contacts_stale
+
+    def _random_yaw_pose(self, xyz: torch.Tensor) -> Pose:
+        q = randomization.random_quaternions(len(xyz), lock_x=True, lock_y=True, device=self.device)
+        return Pose.create_from_pq(xyz, q)
+
+    def compute_sparse_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return info["success"].to(torch.float32)
+
+    def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return self.compute_dense_reward(obs=obs, action=action, info=info) / self.max_dense_reward

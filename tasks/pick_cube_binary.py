@@ -1,0 +1,104 @@
+from typing import Any
+
+import torch
+
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs.pose import Pose
+
+from aced_maniskill.reset_hook import with_demo_resets
+from aced_maniskill.tasks.binary_cube_env import SPAWN_HALF_SIZE, BinaryCubeEnv
+
+
+@register_env("PickCubeBinary-v1", max_episode_steps=50)
+@with_demo_resets
+class PickCubeBinaryEnv(BinaryCubeEnv):
+    """
+    **Task Description:**
+    Pick-and-place with a binary reward, after the Fetch pick-and-place task of the ACED paper:
+    a Panda arm grasps a red cube and moves it to a goal position, which lies either on the
+    table or in the air. Default control mode `pd_ee_delta_pos` (4-D action: end-effector delta
+    position in [-1, 1]^3, scaled to 0.1 m, and gripper, -1 closed to 1 open).
+
+    **Randomizations:**
+    - the cube (half size 0.02 m) is placed flat with its xy uniform in [-0.1, 0.1]^2 and a random yaw
+    - the goal's xy is uniform in [-0.1, 0.1]^2; with probability 0.5 it lies on the table
+      (z = half size), otherwise in the air with z uniform in (half size, half size + 0.3 m];
+      a goal within 2 x goal_thresh of the cube is redrawn, so no episode starts solved
+
+    **Success Conditions:**
+    - the cube centre is within `goal_thresh` (default 0.025 m) of the goal; the episode then terminates
+
+    **Rewards:**
+    - `sparse` (default): exactly 1.0 on a success step, 0.0 otherwise
+    - `dense`: reaching + grasping + placing terms, 4 on success; `normalized_dense` divides by 4
+
+    **Observation (`obs_mode="state"`, 42-D):** robot qpos (9) and qvel (9), is_grasped (1),
+    tcp pose (7), goal position (3), cube pose (7), tcp-to-cube (3), cube-to-goal (3) vectors.
+    """
+
+    max_dense_reward = 4.0
+    max_goal_height = 0.3
+    # Probability that the goal lies on the table rather than in the air.
+    goal_on_table_prob = 0.5
+    goal_resample_tries = 20
+
+    def _load_scene(self, options: dict):
+        self._load_table()
+        self.cube = self._build_cube("cube", color=[1, 0, 0, 1], x=0.0)
+        self.goal_site = self._build_goal_site("goal_site", color=[0, 1, 0, 1])
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        with torch.device(self.device):
+            b = len(env_idx)
+            self._initialize_table(env_idx)
+
+            xyz = torch.zeros((b, 3))
+            xyz[:, :2] = (torch.rand((b, 2)) * 2 - 1) * SPAWN_HALF_SIZE
+            xyz[:, 2] = self.cube_half_size
+            self.cube.set_pose(self._random_yaw_pose(xyz))
+
+            goal = torch.zeros((b, 3))
+            goal[:, :2] = (torch.rand((b, 2)) * 2 - 1) * SPAWN_HALF_SIZE
+            in_air = torch.rand(b) >= self.goal_on_table_prob
+            # 1 - U[0, 1) lies in (0, 1]: an air goal is never exactly on the table.
+            height = (1 - torch.rand(b)) * self.max_goal_height
+            goal[:, 2] = self.cube_half_size + torch.where(in_air, height, torch.zeros_like(height))
+            # Redraw the xy of goals that would start solved (a fixed number of batched tries).
+            for _ in range(self.goal_resample_tries):
+                solved = torch.linalg.norm(goal - xyz, axis=1) <= 2 * self.goal_thresh
+                redraw = (torch.rand((b, 2)) * 2 - 1) * SPAWN_HALF_SIZE
+                goal[:, :2] = torch.where(solved[:, None], redraw, goal[:, :2])
+            self.goal_site.set_pose(Pose.create_from_pq(goal))
+
+    def evaluate(self):
+        obj_to_goal_dist = torch.linalg.norm(self.goal_site.pose.p - self.cube.pose.p, axis=1)
+        is_obj_placed = obj_to_goal_dist <= self.goal_thresh
+        return {
+            "success": is_obj_placed,
+            "is_obj_placed": is_obj_placed,
+            "is_grasped": self._is_grasping(self.cube),
+            "obj_to_goal_dist": obj_to_goal_dist,
+        }
+
+    def _get_obs_extra(self, info: dict):
+        obs = dict(
+            is_grasped=info["is_grasped"],
+            tcp_pose=self.agent.tcp.pose.raw_pose,
+            goal_pos=self.goal_site.pose.p,
+        )
+        if "state" in self.obs_mode:
+            obs.update(
+                obj_pose=self.cube.pose.raw_pose,
+                tcp_to_obj_pos=self.cube.pose.p - self.agent.tcp.pose.p,
+                obj_to_goal_pos=self.goal_site.pose.p - self.cube.pose.p,
+            )
+        return obs
+
+    def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        tcp_to_obj_dist = torch.linalg.norm(self.cube.pose.p - self.agent.tcp.pose.p, axis=1)
+        reward = 1 - torch.tanh(5 * tcp_to_obj_dist)
+        is_grasped = info["is_grasped"].float()
+        reward += is_grasped
+        reward += (1 - torch.tanh(5 * info["obj_to_goal_dist"])) * is_grasped
+        reward[info["success"]] = self.max_dense_reward
+        return reward

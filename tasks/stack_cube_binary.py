@@ -1,0 +1,123 @@
+from typing import Any
+
+import torch
+
+from mani_skill.envs.utils import randomization
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs.pose import Pose
+
+from aced_maniskill.reset_hook import with_demo_resets
+from aced_maniskill.tasks.binary_cube_env import SPAWN_HALF_SIZE, BinaryCubeEnv
+
+
+@register_env("StackCubeBinary-v1", max_episode_steps=100)
+@with_demo_resets
+class StackCubeBinaryEnv(BinaryCubeEnv):
+    """
+    **Task Description:**
+    Block stacking with a binary reward, after the stacking task of the ACED paper: a Panda arm
+    moves a green base cube to a goal on the table and stacks a yellow top cube on it. Default
+    control mode `pd_ee_delta_pos` (4-D action, as in PickCubeBinary-v1).
+
+    **Randomizations:**
+    - both cubes (half size 0.02 m) and the base goal have their xy sampled uniformly in
+      [-0.1, 0.1]^2 such that no two of them overlap; both cubes get a random yaw
+    - the base goal lies on the table (z = half size); the top goal is the base goal plus
+      (0, 0, 2 x half size), so no episode starts solved
+
+    **Success Conditions:**
+    - the base cube is within `goal_thresh` (default 0.025 m) of the base goal and the top cube
+      within `goal_thresh` of the top goal; the episode then terminates
+
+    **Rewards:**
+    - `sparse` (default): exactly 1.0 on a success step, 0.0 otherwise
+    - `dense`: reach/grasp/place the base cube, then reach/grasp/place the top cube, 7 on
+      success; `normalized_dense` divides by 7
+
+    **Observation (`obs_mode="state"`, 59-D):** robot qpos (9) and qvel (9), is_base_grasped (1),
+    is_top_grasped (1), tcp pose (7), base and top goal positions (3 + 3), base and top cube
+    poses (7 + 7), tcp-to-base, tcp-to-top, base-to-goal and top-to-goal vectors (4 x 3).
+    """
+
+    max_dense_reward = 7.0
+
+    def _load_scene(self, options: dict):
+        self._load_table()
+        self.base_cube = self._build_cube("base_cube", color=[0, 1, 0, 1], x=0.0)
+        self.top_cube = self._build_cube("top_cube", color=[1, 1, 0, 1], x=0.1)
+        self.base_goal = self._build_goal_site("base_goal", color=[0, 1, 0, 0.5])
+        self.top_goal = self._build_goal_site("top_goal", color=[1, 1, 0, 0.5])
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        with torch.device(self.device):
+            b = len(env_idx)
+            self._initialize_table(env_idx)
+
+            region = [[-SPAWN_HALF_SIZE] * 2, [SPAWN_HALF_SIZE] * 2]
+            sampler = randomization.UniformPlacementSampler(bounds=region, batch_size=b, device=self.device)
+            # Clearance of a cube's half diagonal plus a margin, so footprints never overlap.
+            radius = self.cube_half_size * 2**0.5 + 0.005
+            base_xy = sampler.sample(radius, 100)
+            top_xy = sampler.sample(radius, 100, verbose=False)
+            goal_xy = sampler.sample(radius, 100, verbose=False)
+
+            xyz = torch.full((b, 3), self.cube_half_size)
+            xyz[:, :2] = base_xy
+            self.base_cube.set_pose(self._random_yaw_pose(xyz.clone()))
+            xyz[:, :2] = top_xy
+            self.top_cube.set_pose(self._random_yaw_pose(xyz.clone()))
+            xyz[:, :2] = goal_xy
+            self.base_goal.set_pose(Pose.create_from_pq(xyz.clone()))
+            xyz[:, 2] += 2 * self.cube_half_size
+            self.top_goal.set_pose(Pose.create_from_pq(xyz))
+
+    def evaluate(self):
+        base_to_goal_dist = torch.linalg.norm(self.base_goal.pose.p - self.base_cube.pose.p, axis=1)
+        top_to_goal_dist = torch.linalg.norm(self.top_goal.pose.p - self.top_cube.pose.p, axis=1)
+        is_base_placed = base_to_goal_dist <= self.goal_thresh
+        is_top_placed = top_to_goal_dist <= self.goal_thresh
+        return {
+            "success": is_base_placed & is_top_placed,
+            "is_base_placed": is_base_placed,
+            "is_top_placed": is_top_placed,
+            "is_base_grasped": self._is_grasping(self.base_cube),
+            "is_top_grasped": self._is_grasping(self.top_cube),
+            "base_to_goal_dist": base_to_goal_dist,
+            "top_to_goal_dist": top_to_goal_dist,
+        }
+
+    def _get_obs_extra(self, info: dict):
+        obs = dict(
+            is_base_grasped=info["is_base_grasped"],
+            is_top_grasped=info["is_top_grasped"],
+            tcp_pose=self.agent.tcp.pose.raw_pose,
+            base_goal_pos=self.base_goal.pose.p,
+            top_goal_pos=self.top_goal.pose.p,
+        )
+        if "state" in self.obs_mode:
+            tcp = self.agent.tcp.pose.p
+            obs.update(
+                base_pose=self.base_cube.pose.raw_pose,
+                top_pose=self.top_cube.pose.raw_pose,
+                tcp_to_base_pos=self.base_cube.pose.p - tcp,
+                tcp_to_top_pos=self.top_cube.pose.p - tcp,
+                base_to_goal_pos=self.base_goal.pose.p - self.base_cube.pose.p,
+                top_to_goal_pos=self.top_goal.pose.p - self.top_cube.pose.p,
+            )
+        return obs
+
+    def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        tcp = self.agent.tcp.pose.p
+        # Stage 1: bring the base cube to its goal.
+        base_grasped = info["is_base_grasped"].float()
+        stage1 = 1 - torch.tanh(5 * torch.linalg.norm(self.base_cube.pose.p - tcp, axis=1))
+        stage1 += base_grasped
+        stage1 += (1 - torch.tanh(5 * info["base_to_goal_dist"])) * base_grasped
+        # Stage 2 (base placed): bring the top cube onto it.
+        top_grasped = info["is_top_grasped"].float()
+        stage2 = 4 - torch.tanh(5 * torch.linalg.norm(self.top_cube.pose.p - tcp, axis=1))
+        stage2 += top_grasped
+        stage2 += (1 - torch.tanh(5 * info["top_to_goal_dist"])) * top_grasped
+        reward = torch.where(info["is_base_placed"], stage2, stage1)
+        reward[info["success"]] = self.max_dense_reward
+        return reward
