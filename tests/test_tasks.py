@@ -1,0 +1,231 @@
+import numpy as np
+import pytest
+import sapien
+import torch
+
+from mani_skill.utils.registration import REGISTERED_ENVS
+
+from conftest import TASKS, cuda, make_env
+
+OBS_DIMS = {"PickCubeBinary-v1": 42, "StackCubeBinary-v1": 59}
+MAX_STEPS = {"PickCubeBinary-v1": 50, "StackCubeBinary-v1": 100}
+H = 0.02  # cube half size
+
+
+@pytest.fixture(scope="module")
+def pick():
+    env = make_env("PickCubeBinary-v1")
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def stack():
+    env = make_env("StackCubeBinary-v1")
+    yield env
+    env.close()
+
+
+def place(actor, xyz):
+    actor.set_pose(sapien.Pose(p=list(map(float, xyz))))
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_registered_made_reset_stepped(env_id):
+    assert env_id in REGISTERED_ENVS
+    assert REGISTERED_ENVS[env_id].max_episode_steps == MAX_STEPS[env_id]
+    env = make_env(env_id)
+    base = env.unwrapped
+    assert base.control_mode == "pd_ee_delta_pos" and base.reward_mode == "sparse"
+    assert env.action_space.shape == (4,)
+    assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (1, OBS_DIMS[env_id])
+    assert base.single_observation_space.shape == (OBS_DIMS[env_id],)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert obs.shape == (1, OBS_DIMS[env_id]) and torch.isfinite(obs).all()
+    assert reward.dtype == torch.float32 and not terminated.any()
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_other_control_mode_selectable(env_id):
+    env = make_env(env_id, control_mode="pd_joint_delta_pos")
+    env.reset(seed=0)
+    assert env.action_space.shape == (8,)
+    env.step(env.action_space.sample())
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_sparse_reward_is_exactly_binary(env_id):
+    env = make_env(env_id)
+    env.reset(seed=1)
+    values = set()
+    for _ in range(30):
+        _, reward, terminated, _, info = env.step(env.action_space.sample())
+        values.add(float(reward))
+        assert float(reward) == float(info["success"])
+    assert values <= {0.0, 1.0}
+    env.close()
+
+
+def test_pick_cube_at_goal_succeeds_and_terminates(pick):
+    base = pick.unwrapped
+    pick.reset(seed=2)
+    goal = np.array([0.05, -0.03, H])  # on the table, so the cube stays put during the step
+    place(base.goal_site, goal)
+    place(base.cube, goal + [0.01, 0, 0])
+    _, reward, terminated, _, info = pick.step(torch.zeros(4))
+    assert bool(info["success"]) and float(reward) == 1.0 and bool(terminated)
+
+
+def test_pick_cube_just_off_goal_fails(pick):
+    base = pick.unwrapped
+    pick.reset(seed=2)
+    goal = np.array([0.05, -0.03, H])
+    place(base.goal_site, goal)
+    place(base.cube, goal + [base.goal_thresh + 0.002, 0, 0])
+    _, reward, terminated, _, info = pick.step(torch.zeros(4))
+    assert not bool(info["success"]) and float(reward) == 0.0 and not bool(terminated)
+
+
+def test_goal_thresh_is_a_constructor_argument():
+    env = make_env("PickCubeBinary-v1", goal_thresh=0.05)
+    base = env.unwrapped
+    env.reset(seed=2)
+    goal = np.array([0.05, -0.03, H])
+    place(base.goal_site, goal)
+    place(base.cube, goal + [0.04, 0, 0])  # off by more than 0.025, within 0.05
+    _, reward, terminated, _, _ = env.step(torch.zeros(4))
+    assert float(reward) == 1.0 and bool(terminated)
+    env.close()
+
+
+def test_stack_on_goals_succeeds_and_partial_stack_fails(stack):
+    base = stack.unwrapped
+    stack.reset(seed=3)
+    goal = np.array([0.0, 0.05, H])
+    place(base.base_goal, goal)
+    place(base.top_goal, goal + [0, 0, 2 * H])
+    place(base.base_cube, goal)
+    place(base.top_cube, goal + [0, 0, 2 * H])
+    _, reward, terminated, _, info = stack.step(torch.zeros(4))
+    assert bool(info["success"]) and float(reward) == 1.0 and bool(terminated)
+
+    stack.reset(seed=3)
+    place(base.base_goal, goal)
+    place(base.top_goal, goal + [0, 0, 2 * H])
+    place(base.base_cube, goal)
+    place(base.top_cube, [-0.08, -0.08, H])  # base placed, top cube still on the table
+    _, reward, terminated, _, info = stack.step(torch.zeros(4))
+    assert bool(info["is_base_placed"]) and not bool(info["success"])
+    assert float(reward) == 0.0 and not bool(terminated)
+
+    stack.reset(seed=3)
+    place(base.base_goal, goal)
+    place(base.top_goal, goal + [0, 0, 2 * H])
+    place(base.base_cube, goal + [0, base.goal_thresh + 0.002, 0])
+    place(base.top_cube, goal + [0, 0, 2 * H])
+    info = base.evaluate()
+    assert bool(info["is_top_placed"]) and not bool(info["success"])
+
+
+def test_pick_goals_half_on_table_half_in_air(pick):
+    base = pick.unwrapped
+    n, on_table, heights = 400, 0, []
+    for seed in range(n):
+        pick.reset(seed=10_000 + seed)
+        goal = base.goal_site.pose.p[0]
+        cube = base.cube.pose.p[0]
+        assert abs(goal[0]) <= 0.1 and abs(goal[1]) <= 0.1
+        assert abs(cube[0]) <= 0.1 and abs(cube[1]) <= 0.1 and abs(cube[2] - H) < 1e-6
+        if abs(float(goal[2]) - H) < 1e-6:
+            on_table += 1
+        else:
+            heights.append(float(goal[2]) - H)
+        assert not bool(base.evaluate()["success"])
+    # Binomial(400, 0.5): sd 10; 4 sd either side.
+    assert abs(on_table - n / 2) <= 40
+    heights = np.array(heights)
+    assert heights.min() > 0 and heights.max() <= 0.3 + 1e-6
+    # Air heights are uniform on (0, 0.3]: mean 0.15, sd of the mean about 0.087/sqrt(200).
+    assert abs(heights.mean() - 0.15) < 4 * 0.087 / np.sqrt(len(heights))
+
+
+def test_stack_starts_never_overlap_or_start_solved(stack):
+    base = stack.unwrapped
+    clearance = 2 * H * np.sqrt(2)  # circumscribed circles apart: footprints cannot overlap
+    for seed in range(200):
+        stack.reset(seed=20_000 + seed)
+        b = base.base_cube.pose.p[0].numpy()
+        t = base.top_cube.pose.p[0].numpy()
+        g = base.base_goal.pose.p[0].numpy()
+        tg = base.top_goal.pose.p[0].numpy()
+        for p, q in [(b, t), (b, g), (t, g)]:
+            assert np.linalg.norm(p[:2] - q[:2]) >= clearance
+        assert abs(g[2] - H) < 1e-6 and np.allclose(tg, g + [0, 0, 2 * H], atol=1e-6)
+        assert np.all(np.abs(np.stack([b, t, g])[:, :2]) <= 0.1 + 1e-6)
+        assert not bool(base.evaluate()["success"])
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_same_seed_same_initial_state(env_id):
+    env = make_env(env_id)
+    env.reset(seed=5)
+    first = env.unwrapped.get_state().clone()
+    env.reset(seed=6)
+    other = env.unwrapped.get_state().clone()
+    env.reset(seed=5)
+    again = env.unwrapped.get_state()
+    assert torch.equal(first, again)
+    assert not torch.allclose(first, other)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_grasp_flags_false_right_after_reset(env_id):
+    """Contacts from a grasp in the previous episode must not leak into the next reset's obs."""
+    env = make_env(env_id)
+    env.reset(seed=0)
+    base = env.unwrapped
+    cube = base.cube if env_id == "PickCubeBinary-v1" else base.base_cube
+    from aced_maniskill.expert import StraightLineExpert
+
+    expert = StraightLineExpert.for_env(base)
+    grasped = False
+    for _ in range(30):
+        _, _, _, _, info = env.step(expert.act())
+        grasped |= bool(base._is_grasping(cube))
+        if expert.plan[min(int(expert.phase), len(expert.plan) - 1)].name == "lift":
+            break
+    assert grasped and bool(base.agent.is_grasping(cube))
+    obs, info = env.reset(seed=1)
+    flags = [k for k in info if k.startswith("is_") and k.endswith("grasped")]
+    assert flags and not any(bool(info[k]) for k in flags)
+    assert float(obs[0, 18]) == 0.0
+    env.close()
+
+
+@pytest.mark.parametrize("reward_mode", ["dense", "normalized_dense"])
+@pytest.mark.parametrize("env_id", TASKS)
+def test_dense_reward_modes(env_id, reward_mode):
+    env = make_env(env_id, reward_mode=reward_mode)
+    env.reset(seed=0)
+    rewards = [float(env.step(env.action_space.sample())[1]) for _ in range(5)]
+    assert all(np.isfinite(rewards)) and max(rewards) > 0
+    if reward_mode == "normalized_dense":
+        assert max(rewards) <= 1.0
+    env.close()
+
+
+@cuda
+@pytest.mark.parametrize("env_id", TASKS)
+def test_gpu_sim_batched(env_id):
+    env = make_env(env_id, num_envs=16, sim_backend="gpu")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (16, OBS_DIMS[env_id]) and obs.is_cuda
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert reward.shape == (16,) and set(reward.unique().tolist()) <= {0.0, 1.0}
+    env.close()
