@@ -7,8 +7,9 @@ are reset, so controller targets match the new state. With no demos loaded (the 
 the task is unchanged.
 
 On GPU sim one reset of k envs is a fixed number of tensor operations. On CPU sim every
-worker process holds its own env and demos; the training process sets stages through
-`vector_env.call("set_curriculum_stages", ...)`.
+worker process holds its own env and demos (`vector_env.call("load_curriculum_demos", ...)`),
+and the training process pushes one stage per worker with
+`vector_env.set_attr("curriculum_stages", [...])`.
 """
 
 from typing import Optional, Sequence, Union
@@ -71,6 +72,11 @@ class DemoResetMixin:
     def curriculum_stages(self) -> Optional[torch.Tensor]:
         return None if self._demos is None else self._stages
 
+    @curriculum_stages.setter
+    def curriculum_stages(self, stages) -> None:
+        # Lets a gymnasium vector env push one stage per worker: set_attr("curriculum_stages", [...]).
+        self.set_curriculum_stages(stages)
+
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         super()._initialize_episode(env_idx, options)
         self._episode_stage[env_idx] = NORMAL_STAGE
@@ -86,7 +92,8 @@ class DemoResetMixin:
         flat = self._demos.flat_index(demo_ids, indices)
         self.scene.set_sim_state(self._demos.states_at(flat), env_ids)
         self._episode_stage[env_ids] = stages
-        self._last_demo_start = (env_ids, demo_ids, indices)
+        # What the last reset drew, for logging and tests.
+        self.last_demo_starts = (env_ids, demo_ids, indices)
         # The observation must be the demo's: contact-based terms are stale until a sim step.
         self._pending_demo_obs = (env_ids, self._demos.obs_at(flat))
 
