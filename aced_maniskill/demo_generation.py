@@ -6,14 +6,21 @@ successful ones, in seed order, into the output file. So the demos depend on `--
 only, not on the backend's batch size or the number of worker processes.
 """
 
+import math
 import os
+import shutil
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import gymnasium as gym
 import h5py
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from mani_skill.utils import gym_utils
 from mani_skill.utils.io_utils import dump_json, load_json
@@ -125,3 +132,57 @@ def select_demos(
         num_saved=len(episodes), attempts=used, successes=successes, success_rate=successes / used,
         mean_length=float(np.mean(lengths)), max_length=int(np.max(lengths)),
     )
+
+
+def default_demo_path(env_id: str, num_demos: int = 100) -> Path:
+    return Path("demos") / env_id / f"expert_{num_demos}.h5"
+
+
+def generate_demos(
+    env_id: str, num_demos: int = 100, seed: int = 0, out: Optional[str] = None, keep_failures: bool = False,
+    sim_backend: str = "cpu", num_envs: int = 256, num_workers: int = 0, chunk_size: int = 25,
+    control_mode: str = "pd_ee_delta_pos", progress: bool = True,
+) -> dict:
+    """Attempt k uses episode seed `seed + k`; rounds of attempts run until `num_demos` succeed.
+
+    CPU: chunks of `chunk_size` attempts over `num_workers` processes (0: one per core);
+    GPU: `num_envs` attempts at once in one process. Returns the summary of `select_demos`.
+    """
+    out = Path(out) if out else default_demo_path(env_id, num_demos)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts_dir = Path(tempfile.mkdtemp(prefix=".parts-", dir=out.parent))
+    start_time = time.time()
+    parts, next_seed, successes = [], seed, 0
+    bar = tqdm(total=num_demos, desc=f"{env_id} demos", unit="demo", disable=not progress)
+    try:
+        while successes < num_demos:
+            # Assume every attempt succeeds, plus a margin; the next round covers any shortfall.
+            needed = num_demos - successes
+            seeds = list(range(next_seed, next_seed + needed + max(2, math.ceil(0.1 * needed))))
+            next_seed += len(seeds)
+            if sim_backend == "gpu":
+                part = str(parts_dir / f"part_{len(parts)}.h5")
+                rounds = [(part, record_attempts(env_id, seeds, part, control_mode, "gpu", num_envs))]
+            else:
+                rounds = _record_on_cpu_workers(env_id, seeds, parts_dir, len(parts), control_mode,
+                                                num_workers or os.cpu_count() or 1, chunk_size)
+            for part, results in rounds:
+                parts.append((part, results))
+                won = sum(ok for _, ok in results)
+                successes += won
+                bar.update(min(won, num_demos - bar.n))
+        bar.close()
+        summary = select_demos(parts, str(out), num_demos, keep_failures, env_kwargs_for(control_mode, sim_backend))
+    finally:
+        shutil.rmtree(parts_dir, ignore_errors=True)
+    summary.update(out=str(out), seconds=time.time() - start_time, env_id=env_id)
+    return summary
+
+
+def _record_on_cpu_workers(env_id, seeds, parts_dir, first_part, control_mode, num_workers, chunk_size):
+    chunks = [seeds[i : i + chunk_size] for i in range(0, len(seeds), chunk_size)]
+    names = [str(parts_dir / f"part_{first_part + i}.h5") for i in range(len(chunks))]
+    with ProcessPoolExecutor(max_workers=min(num_workers, len(chunks)), mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(record_attempts, env_id, c, n, control_mode, "cpu", 1) for c, n in zip(chunks, names)]
+        for name, future in zip(names, futures):
+            yield name, future.result()

@@ -7,21 +7,12 @@ Attempt k uses episode seed `seed + k`; the first `num-demos` successes in seed 
 so the output depends on --seed only, whatever the backend, batch size or worker count.
 """
 
-import math
-import os
-import shutil
-import tempfile
-import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
-from pathlib import Path
 from typing import Literal, Optional
 
 import tyro
-from tqdm import tqdm
 
-from aced_maniskill.demo_generation import env_kwargs_for, record_attempts, select_demos
+from aced_maniskill.demo_generation import generate_demos
 
 
 @dataclass
@@ -48,59 +39,12 @@ class Args:
     """control mode the expert drives and the demos record"""
 
 
-def default_demo_path(env_id: str, num_demos: int) -> Path:
-    return Path("demos") / env_id / f"expert_{num_demos}.h5"
-
-
-def generate(args: Args) -> dict:
-    out = Path(args.out) if args.out else default_demo_path(args.env_id, args.num_demos)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    parts_dir = Path(tempfile.mkdtemp(prefix=".parts-", dir=out.parent))
-    start_time = time.time()
-    parts, next_seed, successes, attempts = [], args.seed, 0, 0
-    bar = tqdm(total=args.num_demos, desc=f"{args.env_id} demos", unit="demo")
-    try:
-        while successes < args.num_demos:
-            # Assume every attempt succeeds, plus a margin; the next round covers any shortfall.
-            needed = args.num_demos - successes
-            count = needed + max(2, math.ceil(0.1 * needed))
-            seeds = list(range(next_seed, next_seed + count))
-            next_seed += count
-            for part, results in run_round(args, seeds, parts_dir, len(parts)):
-                parts.append((part, results))
-                attempts += len(results)
-                won = sum(ok for _, ok in results)
-                successes += won
-                bar.update(min(won, args.num_demos - bar.n))
-        bar.close()
-        summary = select_demos(parts, str(out), args.num_demos, args.keep_failures,
-                               env_kwargs_for(args.control_mode, args.sim_backend))
-    finally:
-        shutil.rmtree(parts_dir, ignore_errors=True)
-    summary.update(out=str(out), seconds=time.time() - start_time, env_id=args.env_id)
-    return summary
-
-
-def run_round(args: Args, seeds: list[int], parts_dir: Path, first_part: int):
-    if args.sim_backend == "gpu":
-        part = str(parts_dir / f"part_{first_part}.h5")
-        yield part, record_attempts(args.env_id, seeds, part, args.control_mode, "gpu", args.num_envs)
-        return
-    chunks = [seeds[i : i + args.chunk_size] for i in range(0, len(seeds), args.chunk_size)]
-    workers = args.num_workers or os.cpu_count() or 1
-    with ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=get_context("spawn")) as pool:
-        futures = [
-            (str(parts_dir / f"part_{first_part + i}.h5"), pool.submit(
-                record_attempts, args.env_id, chunk, str(parts_dir / f"part_{first_part + i}.h5"),
-                args.control_mode, "cpu", 1))
-            for i, chunk in enumerate(chunks)
-        ]
-        for part, future in futures:
-            yield part, future.result()
-
-
 if __name__ == "__main__":
-    s = generate(tyro.cli(Args))
+    args = tyro.cli(Args)
+    s = generate_demos(
+        args.env_id, args.num_demos, args.seed, args.out, args.keep_failures, args.sim_backend,
+        args.num_envs, args.num_workers, args.chunk_size, args.control_mode,
+    )
     print(
         f"{s['env_id']}: saved {s['num_saved']} demos to {s['out']} in {s['seconds']:.1f} s; "
         f"expert success rate {s['successes']}/{s['attempts']} = {s['success_rate']:.1%}; "

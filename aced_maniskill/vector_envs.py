@@ -1,0 +1,181 @@
+"""One interface over the two ways to run many envs: gymnasium's AsyncVectorEnv on the CPU
+sim (one env per worker process) and ManiSkill's ManiSkillVectorEnv on the GPU sim.
+
+Both reset finished episodes in the same step (gymnasium's SAME_STEP autoreset mode, which
+is ManiSkill's behaviour) and return the true final observation, so a learner can bootstrap
+time-limit truncations and never bootstrap terminations, whatever the backend.
+"""
+
+from dataclasses import dataclass
+from typing import Optional, Sequence, Union
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode
+
+from aced_maniskill.curriculum import NORMAL_STAGE
+
+
+@dataclass
+class VecStep:
+    obs: torch.Tensor  # [N, D] observation to act on next (a reset observation where done)
+    reward: torch.Tensor  # [N]
+    terminated: torch.Tensor  # [N] bool: success or failure, not bootstrapped
+    truncated: torch.Tensor  # [N] bool: time limit, bootstrapped from final_obs
+    final_obs: torch.Tensor  # [N, D] true next observation (== obs where not done)
+    episode_stage: torch.Tensor  # [N] stage the finishing episode started in (where done)
+    success: torch.Tensor  # [N] bool: success on this step
+
+
+def env_kwargs(control_mode: str, reward_mode: str = "sparse") -> dict:
+    return dict(obs_mode="state", control_mode=control_mode, reward_mode=reward_mode)
+
+
+class _CpuEnvFactory:
+    """Picklable thunk that builds one CPU-sim env in a worker process."""
+
+    def __init__(self, env_id: str, seed: int, kwargs: dict, video_dir: Optional[str] = None):
+        self.env_id, self.seed, self.kwargs, self.video_dir = env_id, seed, kwargs, video_dir
+
+    def __call__(self):
+        import aced_maniskill  # noqa: F401  (registers the tasks in the worker)
+        from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+        from mani_skill.utils.wrappers.record import RecordEpisode
+
+        # Every process's torch generator starts the same: seed each worker on its own, or
+        # their unseeded resets draw identical start states.
+        torch.manual_seed(self.seed)
+        np.random.seed(self.seed % 2**32)
+        kwargs = dict(self.kwargs)
+        if self.video_dir is not None:
+            kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
+        env = gym.make(self.env_id, **kwargs)
+        if self.video_dir is not None:
+            env = RecordEpisode(env, self.video_dir, save_trajectory=False, save_video=True,
+                                info_on_video=False, avoid_overwriting_video=True)
+        return CPUGymWrapper(env)
+
+
+class CpuVectorEnv:
+    def __init__(self, env_id: str, num_envs: int, seed: int, kwargs: dict, autoreset: bool = True,
+                 video_dir: Optional[str] = None):
+        self.num_envs = num_envs
+        self.device = torch.device("cpu")
+        factories = [_CpuEnvFactory(env_id, seed + i, kwargs, video_dir if i == 0 else None) for i in range(num_envs)]
+        mode = AutoresetMode.SAME_STEP if autoreset else AutoresetMode.DISABLED
+        self.envs = AsyncVectorEnv(factories, context="spawn", autoreset_mode=mode)
+        self.obs_dim = self.envs.single_observation_space.shape[0]
+        self.action_dim = self.envs.single_action_space.shape[0]
+
+    def reset(self, seed: Union[int, Sequence[int], None] = None) -> torch.Tensor:
+        obs, _ = self.envs.reset(seed=seed)
+        return torch.from_numpy(obs).float()
+
+    def step(self, actions: torch.Tensor) -> VecStep:
+        obs, reward, terminated, truncated, info = self.envs.step(actions.cpu().numpy())
+        obs = torch.from_numpy(obs).float()
+        final_obs = obs.clone()
+        stage = torch.full((self.num_envs,), NORMAL_STAGE, dtype=torch.long)
+        success = torch.from_numpy(np.asarray(info.get("success", np.zeros(self.num_envs, bool)), dtype=bool))
+        if "final_obs" in info:
+            done = info["_final_obs"]
+            for i in np.flatnonzero(done):
+                final_obs[i] = torch.from_numpy(info["final_obs"][i])
+            final_info = info["final_info"]
+            stage[done] = torch.from_numpy(final_info["curriculum_stage"][done].astype(np.int64))
+            success[done] = torch.from_numpy(final_info["success"][done].astype(bool))
+        elif "curriculum_stage" in info:
+            stage = torch.from_numpy(info["curriculum_stage"].astype(np.int64))
+        return VecStep(obs, torch.from_numpy(reward).float(), torch.from_numpy(terminated),
+                       torch.from_numpy(truncated), final_obs, stage, success)
+
+    def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
+        self.envs.call("load_curriculum_demos", path, num_demos, c_max)
+
+    def set_stages(self, stages: np.ndarray) -> None:
+        self.envs.set_attr("curriculum_stages", [int(s) for s in stages])
+
+    def close(self) -> None:
+        self.envs.close()
+
+
+class GpuVectorEnv:
+    def __init__(self, env_id: str, num_envs: int, seed: int, kwargs: dict, autoreset: bool = True,
+                 video_dir: Optional[str] = None):
+        import aced_maniskill  # noqa: F401
+        from mani_skill.utils.wrappers.record import RecordEpisode
+        from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+        torch.manual_seed(seed)
+        kwargs = dict(kwargs)
+        if video_dir is not None:
+            kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
+        env = gym.make(env_id, num_envs=num_envs, sim_backend="gpu", **kwargs)
+        if video_dir is not None:
+            max_steps = env.spec.max_episode_steps or env.unwrapped.spec.max_episode_steps
+            env = RecordEpisode(env, video_dir, save_trajectory=False, save_video=True,
+                                max_steps_per_video=max_steps, avoid_overwriting_video=True)
+        self.envs = ManiSkillVectorEnv(env, num_envs, auto_reset=autoreset, ignore_terminations=False)
+        self.base = self.envs.unwrapped
+        self.num_envs = num_envs
+        self.device = self.base.device
+        self.obs_dim = self.envs.single_observation_space.shape[0]
+        self.action_dim = self.envs.single_action_space.shape[0]
+
+    def reset(self, seed: Union[int, Sequence[int], None] = None) -> torch.Tensor:
+        obs, _ = self.envs.reset(seed=list(seed) if isinstance(seed, (list, tuple, range)) else seed)
+        return obs.float()
+
+    def step(self, actions: torch.Tensor) -> VecStep:
+        obs, reward, terminated, truncated, info = self.envs.step(actions)
+        if "final_observation" in info:
+            final_obs, final_info = info["final_observation"], info["final_info"]
+            stage, success = final_info["curriculum_stage"], final_info["success"]
+        else:
+            final_obs, stage, success = obs, info["curriculum_stage"], info["success"]
+        return VecStep(obs.float(), reward.float(), terminated.bool(), truncated.bool(), final_obs.float(),
+                       stage.long(), success.bool())
+
+    def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
+        self.base.load_curriculum_demos(path, num_demos, c_max)
+
+    def set_stages(self, stages: np.ndarray) -> None:
+        self.base.set_curriculum_stages(torch.as_tensor(stages, device=self.device))
+
+    def close(self) -> None:
+        self.envs.close()
+
+
+def make_vector_env(sim_backend: str, env_id: str, num_envs: int, seed: int, kwargs: dict,
+                    autoreset: bool = True, video_dir: Optional[str] = None):
+    cls = GpuVectorEnv if sim_backend == "gpu" else CpuVectorEnv
+    return cls(env_id, num_envs, seed, kwargs, autoreset=autoreset, video_dir=video_dir)
+
+
+@torch.no_grad()
+def evaluate(envs, policy, num_episodes: int, seed: int) -> dict:
+    """Run `num_episodes` episodes from the task's own initial states (the envs carry no demos),
+    episode k with seed `seed + k`, acting with `policy(obs) -> actions`."""
+    successes, returns, lengths = [], [], []
+    for start in range(0, num_episodes, envs.num_envs):
+        seeds = [seed + start + i for i in range(envs.num_envs)]
+        count = min(envs.num_envs, num_episodes - start)
+        obs = envs.reset(seed=seeds)
+        done = torch.zeros(envs.num_envs, dtype=torch.bool)
+        ret = torch.zeros(envs.num_envs)
+        length = torch.zeros(envs.num_envs, dtype=torch.long)
+        success = torch.zeros(envs.num_envs, dtype=torch.bool)
+        while not done[:count].all():
+            step = envs.step(policy(obs))
+            active = ~done
+            ret += step.reward.cpu() * active
+            length += active.long()
+            success |= step.success.cpu() & active
+            done |= (step.terminated | step.truncated).cpu()
+            obs = step.obs
+        successes += success[:count].tolist()
+        returns += ret[:count].tolist()
+        lengths += length[:count].tolist()
+    return dict(success_rate=float(np.mean(successes)), return_mean=float(np.mean(returns)),
+                episode_len=float(np.mean(lengths)), num_episodes=num_episodes)

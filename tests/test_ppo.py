@@ -1,0 +1,132 @@
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from aced_maniskill.advantages import compute_gae
+from aced_maniskill.bc import behaviour_cloning, mean_nll
+from aced_maniskill.demos import load_demos
+from aced_maniskill.vector_envs import CpuVectorEnv, env_kwargs
+from conftest import ROOT, run_script
+
+spec = importlib.util.spec_from_file_location("ppo_aced", ROOT / "scripts" / "ppo_aced.py")
+ppo_aced = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(ppo_aced)
+
+
+def test_gae_by_hand_with_termination_and_truncation():
+    g, lam = 0.9, 0.5
+    # One env, 4 steps: step 1 terminates (success, reward 1); step 3 is cut by the time limit.
+    rewards = torch.tensor([[0.0], [1.0], [0.0], [0.0]])
+    values = torch.tensor([[0.5], [0.6], [0.2], [0.3]])
+    # V(true next obs): step 1 -> V(final obs) = 0.8 (unused: terminated); step 3 -> V(final obs) = 0.4.
+    next_values = torch.tensor([[0.6], [0.8], [0.3], [0.4]])
+    terminated = torch.tensor([[0.0], [1.0], [0.0], [0.0]])
+    done = torch.tensor([[0.0], [1.0], [0.0], [1.0]])
+    adv, ret = compute_gae(rewards, values, next_values, terminated, done, g, lam)
+    d3 = 0.0 + g * 0.4 - 0.3  # truncation: bootstrapped from the final observation
+    d2 = 0.0 + g * 0.3 - 0.2
+    d1 = 1.0 - 0.6  # termination: no bootstrap
+    d0 = 0.0 + g * 0.6 - 0.5
+    a3 = d3
+    a2 = d2 + g * lam * a3
+    a1 = d1  # the episode ended here: nothing flows back from step 2
+    a0 = d0 + g * lam * a1
+    torch.testing.assert_close(adv[:, 0], torch.tensor([a0, a1, a2, a3]))
+    torch.testing.assert_close(ret, adv + values)
+
+
+def test_bc_lowers_nll_and_imitates_demo_actions(pick_demos):
+    demos = load_demos(pick_demos[0])
+    obs, actions = demos.bc_pairs()
+    torch.manual_seed(0)
+    agent = ppo_aced.Agent(obs.shape[1], actions.shape[1], min_std=0.1)
+    agent.normalizer.fit(demos.obs)
+    with torch.no_grad():
+        untrained_err = (agent.act(obs) - actions).pow(2).mean().item()
+    before = mean_nll(agent.log_prob, obs, actions)
+    history = behaviour_cloning(agent.log_prob, list(agent.actor_mean.parameters()) + [agent.actor_logstd],
+                                obs, actions, epochs=300, lr=1e-3, batch_size=64)
+    after = mean_nll(agent.log_prob, obs, actions)
+    with torch.no_grad():
+        trained_err = (agent.act(obs) - actions).pow(2).mean().item()
+    assert after < before - 3 and history[-1] < history[0]
+    assert trained_err < 0.2 * untrained_err
+
+
+def test_cpu_vector_env_returns_true_final_obs_on_truncation():
+    envs = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=dict(env_kwargs("pd_ee_delta_pos"), max_episode_steps=3))
+    try:
+        obs = envs.reset(seed=[0, 1])
+        for t in range(3):
+            prev = obs
+            out = envs.step(torch.zeros(2, 4))
+            obs = out.obs
+        assert out.truncated.tolist() == [True, True] and not out.terminated.any()
+        # obs is already the next episode's first observation; final_obs is where this one ended.
+        assert not torch.allclose(out.final_obs, out.obs)
+        torch.testing.assert_close(out.final_obs[:, 26:29], prev[:, 26:29], atol=1e-3, rtol=0)  # the cube did not move
+        assert out.episode_stage.tolist() == [0, 0]
+    finally:
+        envs.close()
+
+
+def test_cpu_workers_draw_different_unseeded_starts():
+    envs = CpuVectorEnv("PickCubeBinary-v1", 2, seed=7, kwargs=env_kwargs("pd_ee_delta_pos"))
+    try:
+        obs = envs.reset()
+        assert not torch.allclose(obs[0], obs[1])
+    finally:
+        envs.close()
+
+
+SMOKE = ["--num-envs", 2, "--num-steps", 32, "--eval-every", 2, "--eval-episodes", 2, "--final-eval-episodes", 2,
+         "--bc-epochs", 5, "--save-every", 2, "--num-eval-envs", 1]
+
+
+@pytest.mark.parametrize("which", ["pick", "stack"])
+def test_smoke_run_writes_logs_checkpoint_summary_and_resumes(which, pick_demos, stack_demos, tmp_path):
+    path, _ = pick_demos if which == "pick" else stack_demos
+    env_id = "PickCubeBinary-v1" if which == "pick" else "StackCubeBinary-v1"
+    common = ["scripts/ppo_aced.py", "--env-id", env_id, "--demo-path", path, "--runs-dir", tmp_path, *SMOKE,
+              "--c-max", 3, "--threshold", 0.0, "--window", 1, "--check-every-steps", 64]
+    run_script(*common, "--total-timesteps", 256, "--run-name", "first")
+    first = tmp_path / "first"
+    assert list(first.glob("events.out.tfevents.*"))
+    summary = json.loads((first / "summary.json").read_text())
+    assert summary["total_env_steps"] == 256 and summary["args"]["env_id"] == env_id
+    assert 0.0 <= summary["final_eval"]["success_rate"] <= 1.0 and summary["bc"]["nll_after"] < summary["bc"]["nll_before"]
+    ckpt = torch.load(first / "checkpoint.pt", weights_only=False)
+    assert ckpt["global_step"] == 256 and ckpt["iteration"] == 4
+
+    log = run_script(*common, "--total-timesteps", 384, "--run-name", "second", "--resume", first / "checkpoint.pt")
+    assert "resumed" in log and "at iteration 4, step 256" in log
+    assert f"stages {ckpt['controller']['stages']}" in log
+    resumed = torch.load(tmp_path / "second" / "checkpoint.pt", weights_only=False)
+    assert resumed["global_step"] == 384 and resumed["iteration"] == 6
+    assert "BC:" not in log  # the warm start is in the checkpoint, not redone
+
+
+def test_low_threshold_moves_envs_through_the_curriculum(pick_demos, tmp_path):
+    run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "cur",
+               *SMOKE, "--num-steps", 64, "--total-timesteps", 1024, "--threshold", 0.0, "--window", 1,
+               "--check-every-steps", 128, "--c-max", 3)
+    summary = json.loads((tmp_path / "cur" / "summary.json").read_text())
+    moves = {(s["old"], s["new"]) for s in summary["switches"]}
+    assert {(1, 2), (2, 3), (3, 0)} <= moves
+    assert "all_normal" in summary["milestones"] and summary["final_stages"]["0"] == 2
+    # The workers reset from the stages pushed to them: episodes reported starting in each stage.
+    assert {"1", "2", "3", "0"} <= set(summary["episodes_per_stage"])
+
+
+def test_bc_only_and_evaluate_checkpoint(pick_demos, tmp_path):
+    run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "bc",
+               *SMOKE, "--total-timesteps", 0)
+    summary = json.loads((tmp_path / "bc" / "summary.json").read_text())
+    assert summary["total_env_steps"] == 0 and summary["bc"] is not None
+    run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "ev",
+               "--num-eval-envs", 1, "--final-eval-episodes", 2, "--evaluate", "--checkpoint", tmp_path / "bc" / "checkpoint.pt")
+    result = json.loads((tmp_path / "ev" / "eval.json").read_text())
+    assert result["num_episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0
