@@ -78,14 +78,23 @@ class DemoResetMixin:
         self.set_curriculum_stages(stages)
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
-        self._episode_stage[env_idx] = NORMAL_STAGE
         self._pending_demo_obs = None
+        self._episode_stage[env_idx] = NORMAL_STAGE
         if self._demos is None:
+            super()._initialize_episode(env_idx, options)
             return
         stages = self._stages[env_idx]
         from_demo = stages != NORMAL_STAGE
-        env_ids, stages = env_idx[from_demo], stages[from_demo]
+        normal_ids, env_ids, stages = env_idx[~from_demo], env_idx[from_demo], stages[from_demo]
+        if len(normal_ids) == len(env_idx):
+            super()._initialize_episode(env_idx, options)
+        elif len(normal_ids) > 0:
+            # The task's own sampling only for its envs: ManiSkill writes to the envs in the reset mask.
+            mask = self.scene._reset_mask.clone()
+            self.scene._reset_mask[:] = False
+            self.scene._reset_mask[normal_ids] = True
+            super()._initialize_episode(normal_ids, options)
+            self.scene._reset_mask = mask
         if len(env_ids) == 0:
             return
         demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max)
