@@ -196,7 +196,10 @@ class Agent(nn.Module):
         return self.critic(self.normalizer(obs)).squeeze(-1)
 
     def dist(self, obs) -> Normal:
-        mean = self.actor_mean(self.normalizer(obs))
+        return self._dist(self.normalizer(obs))
+
+    def _dist(self, x) -> Normal:
+        mean = self.actor_mean(x)
         log_std = self.actor_logstd.clamp(min=self.min_log_std).expand_as(mean)
         return Normal(mean, log_std.exp())
 
@@ -208,8 +211,7 @@ class Agent(nn.Module):
 
     def get_action_and_value(self, obs, action=None):
         x = self.normalizer(obs)
-        mean = self.actor_mean(x)
-        dist = Normal(mean, self.actor_logstd.clamp(min=self.min_log_std).expand_as(mean).exp())
+        dist = self._dist(x)
         if action is None:
             action = dist.sample()
         return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(x).squeeze(-1)

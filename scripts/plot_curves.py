@@ -1,0 +1,80 @@
+"""Plot a run's learning curves from its TensorBoard logs: evaluation success from the true
+initial states, and the fraction of envs in each curriculum stage, against env steps.
+
+    python scripts/plot_curves.py runs/<run-name> --out docs/<name>.png
+"""
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import tyro  # noqa: E402
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
+
+
+@dataclass
+class Args:
+    run_dir: tyro.conf.Positional[str]
+    """run folder with TensorBoard events (and summary.json)"""
+    out: Optional[str] = None
+    """PNG path (default: <run_dir>/curves.png)"""
+    title: Optional[str] = None
+    """figure title (default: the run folder name)"""
+
+
+def scalars(acc: EventAccumulator, tag: str):
+    if tag not in acc.Tags()["scalars"]:
+        return [], []
+    events = acc.Scalars(tag)
+    return [e.step for e in events], [e.value for e in events]
+
+
+def main(args: Args):
+    run_dir = Path(args.run_dir)
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    c_max = summary.get("args", {}).get("c_max", 5)
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7), sharex=True, gridspec_kw=dict(height_ratios=[3, 2]))
+    steps, success = scalars(acc, "eval/success_rate")
+    ax1.plot(steps, success, marker=".", label="eval success (true initial states)")
+    if summary.get("bc"):
+        ax1.axhline(summary["bc"]["success_rate"], ls="--", c="gray", label="BC only")
+    if summary.get("final_eval"):
+        ax1.plot([summary["total_env_steps"]], [summary["final_eval"]["success_rate"]], "r*", ms=12,
+                 label=f"final eval ({summary['final_eval']['num_episodes']} episodes)")
+    if summary.get("steps_to_convergence"):
+        ax1.axvline(summary["steps_to_convergence"], c="green", ls=":", label="convergence")
+    ax1.set_ylabel("success rate")
+    ax1.set_ylim(-0.02, 1.02)
+    ax1.legend(loc="lower right")
+    ax1.grid(alpha=0.3)
+
+    curves = {s: scalars(acc, f"curriculum/envs_in_stage_{s}") for s in range(c_max + 1)}
+    x = curves[1][0]
+    if x:
+        total = [sum(curves[s][1][i] for s in curves) for i in range(len(x))]
+        order = list(range(1, c_max + 1)) + [0]
+        ax2.stackplot(x, *[[v / t for v, t in zip(curves[s][1], total)] for s in order],
+                      labels=[f"stage {s}" if s else "normal" for s in order], alpha=0.8)
+        ax2.legend(loc="upper left", fontsize=8, ncol=3)
+    ax2.set_ylabel("fraction of envs")
+    ax2.set_xlabel("env steps")
+    ax2.set_ylim(0, 1)
+    fig.suptitle(args.title or run_dir.name)
+    fig.tight_layout()
+    out = Path(args.out) if args.out else run_dir / "curves.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
