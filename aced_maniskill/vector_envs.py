@@ -104,6 +104,7 @@ class GpuVectorEnv:
     def __init__(self, env_id: str, num_envs: int, seed: int, kwargs: dict, autoreset: bool = True,
                  video_dir: Optional[str] = None):
         import aced_maniskill  # noqa: F401
+        from mani_skill.utils import gym_utils
         from mani_skill.utils.wrappers.record import RecordEpisode
         from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
@@ -113,9 +114,9 @@ class GpuVectorEnv:
             kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
         env = gym.make(env_id, num_envs=num_envs, sim_backend="gpu", **kwargs)
         if video_dir is not None:
-            max_steps = env.spec.max_episode_steps or env.unwrapped.spec.max_episode_steps
             env = RecordEpisode(env, video_dir, save_trajectory=False, save_video=True,
-                                max_steps_per_video=max_steps, avoid_overwriting_video=True)
+                                max_steps_per_video=gym_utils.find_max_episode_steps_value(env),
+                                avoid_overwriting_video=True)
         self.envs = ManiSkillVectorEnv(env, num_envs, auto_reset=autoreset, ignore_terminations=False)
         self.base = self.envs.unwrapped
         self.num_envs = num_envs

@@ -130,3 +130,11 @@ def test_bc_only_and_evaluate_checkpoint(pick_demos, tmp_path):
                "--num-eval-envs", 1, "--final-eval-episodes", 2, "--evaluate", "--checkpoint", tmp_path / "bc" / "checkpoint.pt")
     result = json.loads((tmp_path / "ev" / "eval.json").read_text())
     assert result["num_episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0
+
+
+def test_capture_video_saves_evaluation_mp4(pick_demos, tmp_path):
+    run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "vid",
+               "--total-timesteps", 0, "--bc-epochs", 1, "--final-eval-episodes", 1, "--num-eval-envs", 1,
+               "--capture-video")
+    videos = list((tmp_path / "vid" / "videos").glob("*.mp4"))
+    assert videos and all(v.stat().st_size > 1000 for v in videos)
