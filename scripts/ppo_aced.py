@@ -295,7 +295,8 @@ def main(args: Args):
         controller.load_state_dict(ckpt["controller"])
         set_rng_state(ckpt["rng"])
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
-        summary = ckpt["summary"]
+        summary = dict(ckpt["summary"], args=asdict(args))
+        summary.setdefault("resumed_from", []).append(dict(checkpoint=args.resume, step=global_step))
         print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}, "
               f"stages {controller.stages.tolist()}")
     elif args.bc and args.bc_epochs > 0:

@@ -12,7 +12,7 @@ from mani_skill.trajectory import utils as trajectory_utils
 from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset, load_h5_data
 
 from aced_maniskill.demos import DemoError, check_state_layout, load_demos
-from conftest import GRASP_FLAG_COLUMNS, make_env, run_script
+from conftest import GRASP_FLAG_COLUMNS, cuda, make_env, run_script
 
 
 def sha(path):
@@ -193,3 +193,13 @@ def test_state_layout_of_another_task_is_rejected(pick_demos):
     with pytest.raises(DemoError, match="does not match.*missing \\['actors/base_cube'"):
         check_state_layout(demos, env.unwrapped.get_state_dict())
     env.close()
+
+
+@cuda
+def test_gpu_batched_generation(tmp_path):
+    out = tmp_path / "gpu.h5"
+    log = run_script("scripts/generate_demos.py", "--env-id", "PickCubeBinary-v1", "--num-demos", 16, "--seed", 0,
+                     "--sim-backend", "gpu", "--num-envs", 32, "--out", out)
+    successes, attempts = reported_rate(log)
+    demos = load_demos(out, env_id="PickCubeBinary-v1")
+    assert demos.num_demos == 16 and successes == 16 and attempts >= 16
