@@ -32,7 +32,7 @@ def env_kwargs(control_mode: str, reward_mode: str = "sparse") -> dict:
     return dict(obs_mode="state", control_mode=control_mode, reward_mode=reward_mode)
 
 
-class _CpuEnvFactory:
+class CpuEnvFactory:
     """Picklable thunk that builds one CPU-sim env in a worker process."""
 
     def __init__(self, env_id: str, seed: int, kwargs: dict, video_dir: Optional[str] = None):
@@ -62,7 +62,7 @@ class CpuVectorEnv:
                  video_dir: Optional[str] = None):
         self.num_envs = num_envs
         self.device = torch.device("cpu")
-        factories = [_CpuEnvFactory(env_id, seed + i, kwargs, video_dir if i == 0 else None) for i in range(num_envs)]
+        factories = [CpuEnvFactory(env_id, seed + i, kwargs, video_dir if i == 0 else None) for i in range(num_envs)]
         mode = AutoresetMode.SAME_STEP if autoreset else AutoresetMode.DISABLED
         self.envs = AsyncVectorEnv(factories, context="spawn", autoreset_mode=mode)
         self.obs_dim = self.envs.single_observation_space.shape[0]

@@ -12,7 +12,7 @@ import torch
 import tyro
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
-from aced_maniskill.vector_envs import _CpuEnvFactory, env_kwargs
+from aced_maniskill.vector_envs import CpuEnvFactory, env_kwargs
 
 
 @dataclass
@@ -28,7 +28,7 @@ class Args:
 
 
 def single_process(env_id: str, steps: int, control_mode: str) -> float:
-    env = _CpuEnvFactory(env_id, 0, env_kwargs(control_mode))()
+    env = CpuEnvFactory(env_id, 0, env_kwargs(control_mode))()
     env.reset(seed=0)
     env.action_space.seed(0)
     actions = [env.action_space.sample() for _ in range(steps)]
@@ -43,7 +43,7 @@ def single_process(env_id: str, steps: int, control_mode: str) -> float:
 
 
 def vector(env_id: str, steps: int, workers: int, control_mode: str) -> float:
-    envs = AsyncVectorEnv([_CpuEnvFactory(env_id, i, env_kwargs(control_mode)) for i in range(workers)],
+    envs = AsyncVectorEnv([CpuEnvFactory(env_id, i, env_kwargs(control_mode)) for i in range(workers)],
                           context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
     envs.reset(seed=0)
     envs.action_space.seed(0)

@@ -6,6 +6,7 @@ from scipy import stats
 
 import aced_maniskill.reset_hook as reset_hook
 from aced_maniskill.demos import DemoError, load_demos
+from aced_maniskill.vector_envs import CpuEnvFactory, env_kwargs
 from conftest import cuda, make_env
 
 C_MAX = 5
@@ -170,16 +171,9 @@ def test_clear_errors(pick_demos, stack_demos):
     env.close()
 
 
-def _make_pick():
-    import aced_maniskill  # noqa: F401
-    from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
-    import gymnasium as gym
-
-    return CPUGymWrapper(gym.make("PickCubeBinary-v1", obs_mode="state"))
-
-
 def test_cpu_vector_env_stages_pushed_per_worker_and_partial_reset(pick_demos):
-    envs = AsyncVectorEnv([_make_pick, _make_pick], context="spawn")
+    envs = AsyncVectorEnv([CpuEnvFactory("PickCubeBinary-v1", i, env_kwargs("pd_ee_delta_pos")) for i in range(2)],
+                          context="spawn")
     try:
         envs.reset(seed=0)
         envs.call("load_curriculum_demos", str(pick_demos[0]), None, C_MAX)
