@@ -111,12 +111,11 @@ def select_demos(
 
     h5_out, json_out = trajectory_paths(out_path)
     h5_tmp, json_tmp = h5_out.with_name(h5_out.stem + ".tmp.h5"), json_out.with_name(json_out.stem + ".tmp.json")
-    meta, episodes, lengths = None, [], []
+    part_meta = {part: load_json(trajectory_paths(part)[1]) for part, _ in parts}
+    meta, episodes, lengths = next(iter(part_meta.values())), [], []
     with h5py.File(h5_tmp, "w") as out:
         for new_id, (part, i) in enumerate(chosen):
-            part_json = load_json(trajectory_paths(part)[1])
-            meta = meta or part_json
-            ep = dict(part_json["episodes"][i])
+            ep = dict(part_meta[part]["episodes"][i])
             with h5py.File(part, "r") as f:
                 f.copy(f"traj_{ep['episode_id']}", out, f"traj_{new_id}")
             ep["episode_id"] = new_id

@@ -13,6 +13,7 @@ import h5py
 import torch
 
 from mani_skill.trajectory.dataset import load_h5_data
+from mani_skill.utils import tree
 from mani_skill.utils.io_utils import load_json
 
 
@@ -23,28 +24,18 @@ class DemoError(ValueError):
 Tree = Union[torch.Tensor, dict]
 
 
-def _map(tree, fn):
-    if isinstance(tree, dict):
-        return {k: _map(v, fn) for k, v in tree.items()}
-    return fn(tree)
+def _map(x, fn):
+    if isinstance(x, dict):
+        return {k: _map(v, fn) for k, v in x.items()}
+    return fn(x)
 
 
-def _cat(trees: list) -> Tree:
-    if isinstance(trees[0], dict):
-        return {k: _cat([t[k] for t in trees]) for k in trees[0]}
-    return torch.cat(trees)
-
-
-def _leaves(tree, prefix=""):
-    if isinstance(tree, dict):
-        for k, v in tree.items():
+def _leaves(x, prefix=""):
+    if isinstance(x, dict):
+        for k, v in x.items():
             yield from _leaves(v, f"{prefix}/{k}" if prefix else k)
     else:
-        yield prefix, tree
-
-
-def index_tree(tree: Tree, idx) -> Tree:
-    return _map(tree, lambda x: x[idx])
+        yield prefix, x
 
 
 @dataclass
@@ -67,12 +58,12 @@ class DemoSet:
         return self.offsets[demo_ids] + indices
 
     def states_at(self, flat: torch.Tensor) -> dict:
-        return index_tree(self.states, flat)
+        return tree.slice(self.states, flat)
 
     def obs_at(self, flat: torch.Tensor) -> Tree:
         if self.obs is None:
             raise DemoError("these demos were loaded without observations")
-        return index_tree(self.obs, flat)
+        return tree.slice(self.obs, flat)
 
     def bc_pairs(self) -> tuple[Tree, torch.Tensor]:
         """(observation, action) for every state that has an action: all but each trajectory's last."""
@@ -81,7 +72,7 @@ class DemoSet:
         last = self.offsets + self.num_states - 1
         keep = torch.ones(int(self.num_states.sum()), dtype=torch.bool, device=self.num_states.device)
         keep[last] = False
-        return index_tree(self.obs, keep), self.actions
+        return tree.slice(self.obs, keep), self.actions
 
 
 def trajectory_paths(path: Union[str, Path]) -> tuple[Path, Path]:
@@ -195,8 +186,8 @@ def load_demos(
         traj_ids=traj_ids,
         num_states=num_states.to(device),
         offsets=offsets.to(device),
-        states=_map(_cat(states), to_dev),
-        obs=_map(_cat(obs), to_dev) if load_obs else None,
+        states=_map(tree.cat(states), to_dev),
+        obs=_map(tree.cat(obs), to_dev) if load_obs else None,
         actions=to_dev(torch.cat(actions)) if load_actions else None,
     )
 
