@@ -96,6 +96,9 @@ class CpuVectorEnv:
     def set_stages(self, stages: np.ndarray) -> None:
         self.envs.set_attr("curriculum_stages", [int(s) for s in stages])
 
+    def disable_curriculum(self) -> None:
+        self.envs.call("disable_curriculum")
+
     def close(self) -> None:
         self.envs.close()
 
@@ -144,6 +147,9 @@ class GpuVectorEnv:
     def set_stages(self, stages: np.ndarray) -> None:
         self.base.set_curriculum_stages(torch.as_tensor(stages, device=self.device))
 
+    def disable_curriculum(self) -> None:
+        self.base.disable_curriculum()
+
     def close(self) -> None:
         self.envs.close()
 
@@ -156,8 +162,8 @@ def make_vector_env(sim_backend: str, env_id: str, num_envs: int, seed: int, kwa
 
 @torch.no_grad()
 def evaluate(envs, policy, num_episodes: int, seed: int) -> dict:
-    """Run `num_episodes` episodes from the task's own initial states (the envs carry no demos),
-    episode k with seed `seed + k`, acting with `policy(obs) -> actions`."""
+    """Run `num_episodes` episodes, episode k reset with seed `seed + k`, acting with `policy(obs) -> actions`.
+    From the task's own initial states when the envs carry no demos, else from their curriculum stages."""
     successes, returns, lengths = [], [], []
     for start in range(0, num_episodes, envs.num_envs):
         seeds = [seed + start + i for i in range(envs.num_envs)]
@@ -180,3 +186,16 @@ def evaluate(envs, policy, num_episodes: int, seed: int) -> dict:
         lengths += length[:count].tolist()
     return dict(success_rate=float(np.mean(successes)), return_mean=float(np.mean(returns)),
                 episode_len=float(np.mean(lengths)), num_episodes=num_episodes)
+
+
+def evaluate_from_stages(envs, policy, demo_path: str, num_demos: Optional[int], c_max: int,
+                         num_episodes: int, seed: int) -> dict:
+    """`evaluate` from each curriculum stage's demo states, {stage: result} for stages 1..C_max.
+    Shows whether a policy still solves what the curriculum taught it. The envs end with plain resets."""
+    envs.load_curriculum_demos(demo_path, num_demos, c_max)
+    results = {}
+    for stage in range(1, c_max + 1):
+        envs.set_stages(np.full(envs.num_envs, stage))
+        results[stage] = evaluate(envs, policy, num_episodes, seed)
+    envs.disable_curriculum()
+    return results

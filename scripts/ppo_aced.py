@@ -28,7 +28,7 @@ from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
 from aced_maniskill.demo_generation import default_demo_path, generate_demos
 from aced_maniskill.demos import load_demos
 from aced_maniskill.normalization import ObsNormalizer
-from aced_maniskill.vector_envs import env_kwargs, evaluate, make_vector_env
+from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
 
 # The paper's per-task settings (Appendix A): PPO clip, Adam lr, gradient clipping, threshold phi.
 TASK_DEFAULTS = {
@@ -127,6 +127,9 @@ class Args:
     """episodes per evaluation during training"""
     final_eval_episodes: int = 100
     """episodes of the final (and BC-only) evaluation"""
+    eval_stages: bool = False
+    """also evaluate from each curriculum stage's demo states (final-eval-episodes each), at the end and with
+    --evaluate: shows whether the policy still solves what the curriculum taught it"""
     eval_seed: int = 1_000_000
     """seed of the first evaluation episode (demos use seeds from 0)"""
     capture_video: bool = False
@@ -266,11 +269,19 @@ def main(args: Args):
     agent.normalizer.fit(demos.obs)
     policy = lambda obs: agent.act(obs.to(device))  # noqa: E731  (deterministic: the mean action)
 
+    def eval_from_stages() -> dict:
+        results = evaluate_from_stages(eval_envs, policy, str(demo_path), args.num_demos, args.c_max,
+                                       args.final_eval_episodes, args.eval_seed)
+        print("success from curriculum stages: " + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()))
+        return results
+
     if args.evaluate:
         if not args.checkpoint:
             raise SystemExit("--evaluate needs --checkpoint FILE")
         agent.load_state_dict(torch.load(args.checkpoint, map_location=device, weights_only=False)["agent"])
         result = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+        if args.eval_stages:
+            result["from_stages"] = eval_from_stages()
         print(json.dumps(result, indent=2))
         (run_dir / "eval.json").write_text(json.dumps(dict(result, checkpoint=args.checkpoint), indent=2))
         eval_envs.close()
@@ -468,6 +479,8 @@ def main(args: Args):
         seconds_to_convergence=None if conv is None else conv["seconds"],
         final_stages=controller.stage_counts(),
     )
+    if args.eval_stages:
+        summary["final_eval_from_stages"] = eval_from_stages()
     checkpoint(iteration)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"final eval: success {final['success_rate']:.0%} on {args.final_eval_episodes} episodes from the true "

@@ -8,7 +8,7 @@ import torch
 from aced_maniskill.advantages import compute_gae
 from aced_maniskill.bc import behaviour_cloning, mean_nll
 from aced_maniskill.demos import load_demos
-from aced_maniskill.vector_envs import CpuVectorEnv, env_kwargs
+from aced_maniskill.vector_envs import CpuVectorEnv, env_kwargs, evaluate_from_stages
 from conftest import ROOT, run_script
 
 spec = importlib.util.spec_from_file_location("ppo_aced", ROOT / "scripts" / "ppo_aced.py")
@@ -82,6 +82,44 @@ def test_cpu_workers_draw_different_unseeded_starts():
         envs.close()
 
 
+class DemoReplay:
+    """Plays a demo's actions open loop from the demo state an episode starts on. An episode start is
+    recognised by its observation being exactly a demo's (the hook returns the recorded one)."""
+
+    def __init__(self, demo_obs, demo_actions):
+        self.obs, self.actions, self.cursor = demo_obs, demo_actions, None
+
+    def __call__(self, obs):
+        dist, nearest = ((obs[:, None] - self.obs[None]) ** 2).sum(-1).min(1)
+        if self.cursor is None:
+            self.cursor = nearest
+        following = (self.cursor + 1).clamp(max=len(self.actions) - 1)
+        starts = (dist == 0) & ~(obs == self.obs[following]).all(1)
+        self.cursor = torch.where(starts, nearest, following)
+        return self.actions[self.cursor]
+
+
+def test_evaluate_from_stages_starts_each_stage_in_its_section(pick_demos):
+    path = pick_demos[0]
+    replay = DemoReplay(*load_demos(path).bc_pairs())
+    envs = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=env_kwargs("pd_ee_delta_pos"), autoreset=False)
+    try:
+        plain = envs.reset(seed=[7, 8])
+        results = evaluate_from_stages(envs, replay, str(path), None, 5, num_episodes=6, seed=0)
+        after = envs.reset(seed=[7, 8])
+    finally:
+        envs.close()
+    assert sorted(results) == [1, 2, 3, 4, 5]
+    # Started on a demo's own states, replaying the demo finishes it.
+    assert all(r["success_rate"] == 1.0 for r in results.values()), results
+    # Same seeds pick the same demos and offsets in every stage, and stage C starts one interval of the
+    # demo ((len - 1) // C_max, about 5 steps here) before stage C - 1.
+    lengths = [results[s]["episode_len"] for s in range(1, 6)]
+    steps = np.diff(lengths)
+    assert lengths[0] < 8 and (steps > 3).all() and (steps < 7).all(), lengths
+    torch.testing.assert_close(after, plain)  # the envs went back to the task's own resets
+
+
 SMOKE = ["--num-envs", 2, "--num-steps", 32, "--eval-every", 2, "--eval-episodes", 2, "--final-eval-episodes", 2,
          "--bc-epochs", 5, "--save-every", 2, "--num-eval-envs", 1]
 
@@ -127,9 +165,12 @@ def test_bc_only_and_evaluate_checkpoint(pick_demos, tmp_path):
     summary = json.loads((tmp_path / "bc" / "summary.json").read_text())
     assert summary["total_env_steps"] == 0 and summary["bc"] is not None
     run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "ev",
-               "--num-eval-envs", 1, "--final-eval-episodes", 2, "--evaluate", "--checkpoint", tmp_path / "bc" / "checkpoint.pt")
+               "--num-eval-envs", 1, "--final-eval-episodes", 2, "--evaluate", "--checkpoint", tmp_path / "bc" / "checkpoint.pt",
+               "--eval-stages", "--c-max", 3)
     result = json.loads((tmp_path / "ev" / "eval.json").read_text())
     assert result["num_episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0
+    assert sorted(result["from_stages"]) == ["1", "2", "3"]
+    assert all(r["num_episodes"] == 2 for r in result["from_stages"].values())
 
 
 def test_capture_video_saves_evaluation_mp4(pick_demos, tmp_path):
