@@ -54,7 +54,7 @@ def main(args: Args):
         ax1.axvline(summary["steps_to_convergence"], c="green", ls=":", label="convergence")
     ax1.set_ylabel("success rate")
     ax1.set_ylim(-0.02, 1.02)
-    ax1.legend(loc="lower right")
+    ax1.legend(loc="upper left")  # both curves start low: the top left stays clear
     ax1.grid(alpha=0.3)
 
     curves = {s: scalars(acc, f"curriculum/envs_in_stage_{s}") for s in range(c_max + 1)}
