@@ -6,6 +6,7 @@ start), NORMAL_STAGE (0) means the env resets from the task's own distribution.
 """
 
 from collections import deque
+from typing import Optional
 
 import numpy as np
 import torch
@@ -49,79 +50,115 @@ def sample_section_indices(
 
 
 def sample_demo_starts(
-    num_states: torch.Tensor, stages: torch.Tensor, c_max: int
+    num_states: torch.Tensor, stages: torch.Tensor, c_max: int, uniforms: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Algorithm 2, lines 1-4: a uniformly chosen demo per env and a start index in section C_e.
 
-    Draws from torch's global RNG on num_states' device, so ManiSkill's seeded resets reproduce it.
+    uniforms: [k, 2] draws in [0, 1), one row per env (the demo, then the state in the section);
+    the hook takes them from each env's own episode RNG, so seeded resets reproduce them.
     """
-    k = len(stages)
-    device = num_states.device
-    demo_ids = torch.randint(len(num_states), (k,), device=device)
-    rand = torch.rand(k, device=device)
-    return demo_ids, sample_section_indices(num_states, demo_ids, stages, c_max, rand)
+    uniforms = uniforms.to(num_states.device)
+    demo_ids = torch.minimum((uniforms[:, 0] * len(num_states)).long(), torch.tensor(len(num_states) - 1))
+    return demo_ids, sample_section_indices(num_states, demo_ids, stages, c_max, uniforms[:, 1])
 
 
 class CurriculumController:
-    """Algorithm 1's curriculum switching, independently per parallel env.
+    """Algorithm 1's curriculum switching for W logical rollout workers over N envs.
 
-    Feed it finished-episode returns (with the stage each episode started in) and call
-    `end_iteration` once per training iteration. Every `check_period` iterations, an env whose
-    `window` most recent episodes in its current stage average at least `threshold` moves on:
-    C_e -> C_e + 1, or from C_max to a normal env. Episodes from an earlier stage do not count,
-    so every switch is earned by `window` episodes in the new stage.
+    The paper ran 60 rollout workers, each with its own curriculum number C that switches on its
+    own. Here W workers share however many envs exist: env e runs, one episode after another, the
+    workers e, e + N, e + 2N, ... below W (with W < N, env e always runs worker e mod W). An
+    episode starts from its worker's stage at that moment and its return is credited to that
+    worker, so W = N gives one worker per env and W > N mixes stages within every batch.
+
+    Because vector envs reset a finished episode within the step, the stage of an env's next
+    episode is set before it starts: `env_stages()` gives, per env, the stage of the worker that
+    env runs next; push it to the envs whenever it changes. Feed finished episodes with
+    `record_episode(env, return, stage)` and call `end_iteration` once per training iteration.
+    Every `check_period` iterations, a worker whose `window` most recent episodes in its current
+    stage average at least `threshold` moves on: C -> C + 1, or from C_max to normal. Episodes
+    from an earlier stage do not count, so every switch is earned by `window` episodes in the
+    new stage.
     """
 
-    def __init__(self, num_envs: int, c_max: int = 5, threshold: float = 0.9, check_period: int = 120, window: int = 3):
+    def __init__(self, num_envs: int, c_max: int = 5, threshold: float = 0.9, check_period: int = 120,
+                 window: int = 3, num_workers: Optional[int] = None):
         if c_max < 1:
             raise ValueError(f"C_max must be at least 1, got {c_max}")
         if window < 1 or check_period < 1:
             raise ValueError("window (n) and check_period (t) must be at least 1")
+        num_workers = num_envs if num_workers is None else num_workers
+        if num_envs < 1 or num_workers < 1:
+            raise ValueError(f"need at least one env and one worker, got {num_envs} envs, {num_workers} workers")
         self.num_envs = num_envs
+        self.num_workers = num_workers
         self.c_max = c_max
         self.threshold = threshold
         self.check_period = check_period
         self.window = window
-        self.stages = np.ones(num_envs, dtype=np.int64)
+        self.stages = np.ones(num_workers, dtype=np.int64)  # per worker
+        self.running = np.arange(num_envs) % num_workers  # worker of each env's current episode
+        self.upcoming = self._next_worker(self.running)  # worker of each env's next episode
         self.iteration = 0
-        self._recent = [deque(maxlen=window) for _ in range(num_envs)]
+        self._recent = [deque(maxlen=window) for _ in range(num_workers)]
         self._period_returns = {s: [] for s in range(c_max + 1)}
-        self.switch_log: list[tuple[int, int, int, int]] = []  # (iteration, env, old stage, new stage)
+        self.switch_log: list[tuple[int, int, int, int]] = []  # (iteration, worker, old stage, new stage)
+
+    def _next_worker(self, workers: np.ndarray) -> np.ndarray:
+        if self.num_workers <= self.num_envs:
+            return workers.copy()
+        nxt = workers + self.num_envs
+        return np.where(nxt < self.num_workers, nxt, np.arange(self.num_envs))
 
     @property
     def all_normal(self) -> bool:
         return bool((self.stages == NORMAL_STAGE).all())
 
-    def record_episode(self, env: int, episode_return: float, stage: int) -> None:
+    def first_stages(self) -> np.ndarray:
+        """Stage per env for the first reset of a run (each env's running worker)."""
+        return self.stages[self.running]
+
+    def env_stages(self) -> np.ndarray:
+        """Stage per env for the next episode each env starts (its upcoming worker's stage)."""
+        return self.stages[self.upcoming]
+
+    def record_episode(self, env: int, episode_return: float, stage: int) -> int:
+        """Credit a finished episode of `env` (started in `stage`) to its worker; the env has
+        started its upcoming worker's episode. Returns the credited worker."""
         stage = int(stage)
-        if stage == self.stages[env]:
-            self._recent[env].append(float(episode_return))
+        worker = int(self.running[env])
+        if stage == self.stages[worker]:
+            self._recent[worker].append(float(episode_return))
         if 0 <= stage <= self.c_max:
             self._period_returns[stage].append(float(episode_return))
+        self.running[env] = self.upcoming[env]
+        self.upcoming[env] = self._next_worker(self.upcoming)[env]
+        return worker
 
     def end_iteration(self) -> list[tuple[int, int, int]]:
-        """Count one iteration; on a check iteration switch the envs that qualify.
+        """Count one iteration; on a check iteration switch the workers that qualify.
 
-        Returns the switches made as (env, old stage, new stage).
+        Returns the switches made as (worker, old stage, new stage).
         """
         self.iteration += 1
         if self.iteration % self.check_period != 0:
             return []
         switches = []
-        for env in range(self.num_envs):
-            stage = int(self.stages[env])
-            recent = self._recent[env]
+        for worker in range(self.num_workers):
+            stage = int(self.stages[worker])
+            recent = self._recent[worker]
             if stage == NORMAL_STAGE or len(recent) < self.window:
                 continue
             if sum(recent) / len(recent) >= self.threshold:
                 new = stage + 1 if stage < self.c_max else NORMAL_STAGE
-                self.stages[env] = new
+                self.stages[worker] = new
                 recent.clear()
-                switches.append((env, stage, new))
-                self.switch_log.append((self.iteration, env, stage, new))
+                switches.append((worker, stage, new))
+                self.switch_log.append((self.iteration, worker, stage, new))
         return switches
 
     def stage_counts(self) -> dict[int, int]:
+        """How many workers are in each stage."""
         return {s: int((self.stages == s).sum()) for s in range(self.c_max + 1)}
 
     def pop_period_stats(self) -> dict[int, tuple[float, int]]:
@@ -133,26 +170,31 @@ class CurriculumController:
     def state_dict(self) -> dict:
         return {
             "num_envs": self.num_envs,
+            "num_workers": self.num_workers,
             "c_max": self.c_max,
             "threshold": self.threshold,
             "check_period": self.check_period,
             "window": self.window,
             "stages": self.stages.tolist(),
+            "running": self.running.tolist(),
+            "upcoming": self.upcoming.tolist(),
             "iteration": self.iteration,
             "recent": [list(r) for r in self._recent],
             "switch_log": [list(s) for s in self.switch_log],
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if state["num_envs"] != self.num_envs or state["c_max"] != self.c_max:
-            raise ValueError(
-                f"checkpointed curriculum has num_envs={state['num_envs']}, c_max={state['c_max']}; "
-                f"this run has num_envs={self.num_envs}, c_max={self.c_max}"
-            )
+        """Restore a checkpointed controller: its stages, windows and iteration count, and the
+        settings (phi, t, n) it ran with; num_envs, num_workers and C_max must match."""
+        for key in ("num_envs", "num_workers", "c_max"):
+            if state[key] != getattr(self, key):
+                raise ValueError(f"checkpointed curriculum has {key}={state[key]}, this run has {getattr(self, key)}")
         self.threshold = state["threshold"]
         self.check_period = state["check_period"]
         self.window = state["window"]
         self.stages = np.asarray(state["stages"], dtype=np.int64)
+        self.running = np.asarray(state["running"], dtype=np.int64)
+        self.upcoming = np.asarray(state["upcoming"], dtype=np.int64)
         self.iteration = state["iteration"]
         self._recent = [deque(r, maxlen=self.window) for r in state["recent"]]
         self.switch_log = [tuple(s) for s in state["switch_log"]]

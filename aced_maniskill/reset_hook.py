@@ -65,6 +65,19 @@ class DemoResetMixin:
         check_stages(stages, self._c_max)
         self._stages = stages.clone()
 
+    def episode_rng_state(self) -> dict:
+        """ManiSkill's per-env main and episode RNGs (they decide every unseeded reset), for checkpoints."""
+        return dict(main_seed=list(self._main_seed), episode_seed=self._episode_seed.copy(),
+                    main=[r.get_state() for r in self._batched_main_rng.rngs],
+                    episode=[r.get_state() for r in self._batched_episode_rng.rngs])
+
+    def set_episode_rng_state(self, state: dict) -> None:
+        self._main_seed = list(state["main_seed"])
+        self._episode_seed = state["episode_seed"].copy()
+        for rngs, key in ((self._batched_main_rng.rngs, "main"), (self._batched_episode_rng.rngs, "episode")):
+            for rng, s in zip(rngs, state[key]):
+                rng.set_state(s)
+
     def disable_curriculum(self) -> None:
         self._demos = None
 
@@ -97,7 +110,9 @@ class DemoResetMixin:
             self.scene._reset_mask = mask
         if len(env_ids) == 0:
             return
-        demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max)
+        uniforms = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (2,))
+        uniforms = torch.as_tensor(uniforms, dtype=torch.float32).reshape(len(env_ids), 2)
+        demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max, uniforms)
         flat = self._demos.flat_index(demo_ids, indices)
         self.scene.set_sim_state(self._demos.states_at(flat), env_ids)
         self._episode_stage[env_ids] = stages

@@ -9,7 +9,6 @@ import sapien
 import torch
 
 from mani_skill.envs.sapien_env import BaseEnv
-from mani_skill.envs.utils import randomization
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.building import actors
@@ -39,6 +38,9 @@ class BinaryCubeEnv(BaseEnv):
         self.robot_init_qpos_noise = robot_init_qpos_noise
         self.goal_thresh = goal_thresh
         self.cube_half_size = CUBE_HALF_SIZE
+        # Every env draws its start from its own episode RNG (ManiSkill's batched RNG, reseeded
+        # per env on partial resets), so an env's start depends on its seed only, on CPU and GPU alike.
+        kwargs.setdefault("enhanced_determinism", True)
         super().__init__(*args, robot_uids=robot_uids, control_mode=control_mode, **kwargs)
 
     @property
@@ -94,9 +96,31 @@ class BinaryCubeEnv(BaseEnv):
     def _is_grasping(self, actor) -> torch.Tensor:
         return self.agent.is_grasping(actor) & ~self._contacts_stale
 
-    def _random_yaw_pose(self, xyz: torch.Tensor) -> Pose:
-        q = randomization.random_quaternions(len(xyz), lock_x=True, lock_y=True, device=self.device)
+    def _uniform(self, env_idx: torch.Tensor, *shape: int, low: float = 0.0, high: float = 1.0) -> torch.Tensor:
+        """[len(env_idx), *shape] uniform draws, each env's from its own episode RNG."""
+        draws = self._batched_episode_rng[env_idx].uniform(low, high, shape)
+        return torch.as_tensor(draws, dtype=torch.float32, device=self.device).reshape(len(env_idx), *shape)
+
+    def _random_yaw_pose(self, env_idx: torch.Tensor, xyz: torch.Tensor) -> Pose:
+        half_yaw = self._uniform(env_idx, low=0.0, high=np.pi)
+        q = torch.zeros((len(xyz), 4), device=self.device)
+        q[:, 0], q[:, 3] = torch.cos(half_yaw), torch.sin(half_yaw)
         return Pose.create_from_pq(xyz, q)
+
+    def _place_apart(self, env_idx: torch.Tensor, count: int, radius: float, trials: int = 100) -> torch.Tensor:
+        """[len(env_idx), count, 2] xy positions in the spawn square, each at least 2 * radius from
+        the ones before it: per env, the first of `trials` candidates that fits (the last if none)."""
+        b = len(env_idx)
+        candidates = self._uniform(env_idx, count, trials, 2, low=-SPAWN_HALF_SIZE, high=SPAWN_HALF_SIZE)
+        placed = torch.zeros((b, count, 2), device=self.device)
+        rows = torch.arange(b, device=self.device)
+        for k in range(count):
+            fits = torch.ones((b, trials), dtype=torch.bool, device=self.device)
+            for j in range(k):
+                fits &= torch.linalg.norm(candidates[:, k] - placed[:, j : j + 1], dim=-1) > 2 * radius
+            fits[:, -1] = True
+            placed[:, k] = candidates[rows, k, fits.float().argmax(1)]
+        return placed
 
     def compute_sparse_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return info["success"].to(torch.float32)

@@ -53,21 +53,21 @@ class PickCubeBinaryEnv(BinaryCubeEnv):
             self._initialize_table(env_idx)
 
             xyz = torch.zeros((b, 3))
-            xyz[:, :2] = (torch.rand((b, 2)) * 2 - 1) * SPAWN_HALF_SIZE
+            xyz[:, :2] = self._uniform(env_idx, 2, low=-SPAWN_HALF_SIZE, high=SPAWN_HALF_SIZE)
             xyz[:, 2] = self.cube_half_size
-            self.cube.set_pose(self._random_yaw_pose(xyz))
+            self.cube.set_pose(self._random_yaw_pose(env_idx, xyz))
 
             goal = torch.zeros((b, 3))
-            goal[:, :2] = (torch.rand((b, 2)) * 2 - 1) * SPAWN_HALF_SIZE
-            in_air = torch.rand(b) >= self.goal_on_table_prob
+            goal[:, :2] = self._uniform(env_idx, 2, low=-SPAWN_HALF_SIZE, high=SPAWN_HALF_SIZE)
+            in_air = self._uniform(env_idx) >= self.goal_on_table_prob
             # 1 - U[0, 1) lies in (0, 1]: an air goal is never exactly on the table.
-            height = (1 - torch.rand(b)) * self.max_goal_height
+            height = (1 - self._uniform(env_idx)) * self.max_goal_height
             goal[:, 2] = self.cube_half_size + torch.where(in_air, height, torch.zeros_like(height))
             # Redraw the xy of goals that would start solved (a fixed number of batched tries).
-            for _ in range(self.goal_resample_tries):
+            redraws = self._uniform(env_idx, self.goal_resample_tries, 2, low=-SPAWN_HALF_SIZE, high=SPAWN_HALF_SIZE)
+            for k in range(self.goal_resample_tries):
                 solved = torch.linalg.norm(goal - xyz, axis=1) <= 2 * self.goal_thresh
-                redraw = (torch.rand((b, 2)) * 2 - 1) * SPAWN_HALF_SIZE
-                goal[:, :2] = torch.where(solved[:, None], redraw, goal[:, :2])
+                goal[:, :2] = torch.where(solved[:, None], redraws[:, k], goal[:, :2])
             self.goal_site.set_pose(Pose.create_from_pq(goal))
 
     def evaluate(self):

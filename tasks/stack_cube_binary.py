@@ -2,12 +2,11 @@ from typing import Any
 
 import torch
 
-from mani_skill.envs.utils import randomization
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
 from aced_maniskill.reset_hook import with_demo_resets
-from aced_maniskill.tasks.binary_cube_env import SPAWN_HALF_SIZE, BinaryCubeEnv
+from aced_maniskill.tasks.binary_cube_env import BinaryCubeEnv
 
 
 @register_env("StackCubeBinary-v1", max_episode_steps=100)
@@ -53,19 +52,15 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
             b = len(env_idx)
             self._initialize_table(env_idx)
 
-            region = [[-SPAWN_HALF_SIZE] * 2, [SPAWN_HALF_SIZE] * 2]
-            sampler = randomization.UniformPlacementSampler(bounds=region, batch_size=b, device=self.device)
             # Clearance of a cube's half diagonal plus a margin, so footprints never overlap.
             radius = self.cube_half_size * 2**0.5 + 0.005
-            base_xy = sampler.sample(radius, 100)
-            top_xy = sampler.sample(radius, 100, verbose=False)
-            goal_xy = sampler.sample(radius, 100, verbose=False)
+            base_xy, top_xy, goal_xy = self._place_apart(env_idx, 3, radius).unbind(1)
 
             xyz = torch.full((b, 3), self.cube_half_size)
             xyz[:, :2] = base_xy
-            self.base_cube.set_pose(self._random_yaw_pose(xyz.clone()))
+            self.base_cube.set_pose(self._random_yaw_pose(env_idx, xyz.clone()))
             xyz[:, :2] = top_xy
-            self.top_cube.set_pose(self._random_yaw_pose(xyz.clone()))
+            self.top_cube.set_pose(self._random_yaw_pose(env_idx, xyz.clone()))
             xyz[:, :2] = goal_xy
             self.base_goal.set_pose(Pose.create_from_pq(xyz.clone()))
             xyz[:, 2] += 2 * self.cube_half_size

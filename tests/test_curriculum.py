@@ -37,7 +37,7 @@ def test_sampled_indices_lie_in_section_and_never_at_the_goal(c_max):
     num_states = torch.tensor([9, 26, 40, 57])
     for stage in range(1, c_max + 1):
         stages = torch.full((4000,), stage)
-        demo, idx = sample_demo_starts(num_states, stages, c_max)
+        demo, idx = sample_demo_starts(num_states, stages, c_max, torch.rand(len(stages), 2))
         for d in range(4):
             lo, hi = section_bounds(int(num_states[d]), c_max, stage)
             sel = idx[demo == d]
@@ -49,7 +49,7 @@ def test_sections_uniform_and_demos_uniform():
     torch.manual_seed(1)
     c_max, num_states = 5, torch.tensor([31, 46, 61])
     stages = torch.randint(1, c_max + 1, (60_000,))
-    demo, idx = sample_demo_starts(num_states, stages, c_max)
+    demo, idx = sample_demo_starts(num_states, stages, c_max, torch.rand(len(stages), 2))
     counts = torch.bincount(demo, minlength=3).numpy()
     assert stats.chisquare(counts).pvalue > 1e-3
     for d in range(3):
@@ -64,7 +64,7 @@ def test_sections_uniform_and_demos_uniform():
 def test_c_max_one_samples_whole_demos():
     torch.manual_seed(2)
     num_states = torch.tensor([12])
-    demo, idx = sample_demo_starts(num_states, torch.ones(20_000, dtype=torch.long), 1)
+    demo, idx = sample_demo_starts(num_states, torch.ones(20_000, dtype=torch.long), 1, torch.rand(20_000, 2))
     hist = np.bincount(idx.numpy(), minlength=11)
     assert len(hist) == 11 and stats.chisquare(hist).pvalue > 1e-3
 

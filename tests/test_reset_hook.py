@@ -138,7 +138,7 @@ def test_zero_action_after_mid_demo_reset_holds_the_arm(pick_env, pick_demos, mo
     index = flat - int(demos.offsets[demo])
     assert 0 < index and float(speed[flat]) < 0.05
     monkeypatch.setattr(reset_hook, "sample_demo_starts",
-                        lambda num_states, stages, c_max: (torch.tensor([demo]), torch.tensor([index])))
+                        lambda num_states, stages, c_max, uniforms: (torch.tensor([demo]), torch.tensor([index])))
     base.set_curriculum_stages(1)
     # Leave the arm somewhere else first, so stale controller targets would show.
     pick_env.reset(seed=5)
