@@ -1,8 +1,25 @@
-"""Behaviour cloning warm start: maximise the log-likelihood of demo actions under the policy."""
+"""Behaviour cloning warm start: maximise the log-likelihood of demo actions under the policy.
 
-from typing import Callable, Iterable
+Large batches with early stopping on a held-out NLL make BC take seconds on a CPU instead of
+the minutes that many small-batch epochs took, and stop before the std collapses onto the
+training pairs.
+"""
+
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Optional
 
 import torch
+from tqdm import tqdm
+
+
+@dataclass
+class BCResult:
+    epochs: int  # epochs run
+    best_epoch: int  # epoch whose weights were kept (lowest held-out NLL)
+    train_nll: list[float] = field(default_factory=list)  # mean NLL per epoch on the training pairs
+    heldout_nll: list[float] = field(default_factory=list)  # NLL per epoch on the held-out pairs
+    num_train: int = 0
+    num_heldout: int = 0
 
 
 def behaviour_cloning(
@@ -11,32 +28,60 @@ def behaviour_cloning(
     obs: torch.Tensor,
     actions: torch.Tensor,
     epochs: int,
-    lr: float = 2e-4,
-    batch_size: int = 256,
-    generator: torch.Generator = None,
-    on_epoch: Callable[[int, float], None] = None,
-) -> list[float]:
+    lr: float = 1e-3,
+    batch_size: int = 512,
+    heldout_fraction: float = 0.1,
+    patience: int = 50,
+    generator: Optional[torch.Generator] = None,
+    progress: bool = True,
+    on_epoch: Optional[Callable[[int, float, float], None]] = None,
+) -> BCResult:
     """Adam on the negative log-likelihood -log pi(a | s) of the demo pairs (the paper's BC).
 
-    `log_prob(obs, actions)` returns per-sample log-likelihoods. Returns the mean NLL per epoch.
+    `log_prob(obs, actions)` returns per-sample log-likelihoods. A random `heldout_fraction` of the
+    pairs is kept out of training; after at most `epochs` epochs, or `patience` epochs without a
+    lower held-out NLL (0: never stop early), the parameters of the best held-out epoch are restored.
+    With no held-out pairs (heldout_fraction 0) all epochs run and the last weights are kept.
     """
+    params = list(params)
     optimizer = torch.optim.Adam(params, lr=lr)
     n = len(obs)
-    history = []
-    for epoch in range(epochs):
-        order = torch.randperm(n, generator=generator, device="cpu").to(obs.device)
+    order = torch.randperm(n, generator=generator).to(obs.device)
+    num_heldout = int(round(heldout_fraction * n)) if n > 1 else 0
+    heldout, train = order[:num_heldout], order[num_heldout:]
+    result = BCResult(epochs=0, best_epoch=-1, num_train=len(train), num_heldout=num_heldout)
+    best, best_nll = None, float("inf")
+    bar = tqdm(range(epochs), desc="BC", unit="epoch", disable=not progress, leave=False)
+    for epoch in bar:
+        perm = train[torch.randperm(len(train), generator=generator).to(obs.device)]
         total = 0.0
-        for start in range(0, n, batch_size):
-            idx = order[start : start + batch_size]
+        for start in range(0, len(perm), batch_size):
+            idx = perm[start : start + batch_size]
             loss = -log_prob(obs[idx], actions[idx]).mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
             total += loss.item() * len(idx)
-        history.append(total / n)
+        result.train_nll.append(total / len(perm))
+        result.epochs = epoch + 1
+        if num_heldout:
+            result.heldout_nll.append(mean_nll(log_prob, obs[heldout], actions[heldout]))
+            if result.heldout_nll[-1] < best_nll:
+                best_nll, result.best_epoch = result.heldout_nll[-1], epoch
+                best = [p.detach().clone() for p in params]
+            bar.set_postfix(train=f"{result.train_nll[-1]:.3f}", heldout=f"{result.heldout_nll[-1]:.3f}", refresh=False)
         if on_epoch is not None:
-            on_epoch(epoch, history[-1])
-    return history
+            on_epoch(epoch, result.train_nll[-1], result.heldout_nll[-1] if num_heldout else float("nan"))
+        if num_heldout and patience and epoch - result.best_epoch >= patience:
+            break
+    bar.close()
+    if best is not None:
+        with torch.no_grad():
+            for p, b in zip(params, best):
+                p.copy_(b)
+    else:
+        result.best_epoch = result.epochs - 1
+    return result
 
 
 @torch.no_grad()

@@ -101,7 +101,6 @@ class CurriculumController:
         self.upcoming = self._next_worker(self.running)  # worker of each env's next episode
         self.iteration = 0
         self._recent = [deque(maxlen=window) for _ in range(num_workers)]
-        self._period_returns = {s: [] for s in range(c_max + 1)}
         self.switch_log: list[tuple[int, int, int, int]] = []  # (iteration, worker, old stage, new stage)
 
     def _next_worker(self, workers: np.ndarray) -> np.ndarray:
@@ -129,8 +128,6 @@ class CurriculumController:
         worker = int(self.running[env])
         if stage == self.stages[worker]:
             self._recent[worker].append(float(episode_return))
-        if 0 <= stage <= self.c_max:
-            self._period_returns[stage].append(float(episode_return))
         self.running[env] = self.upcoming[env]
         self.upcoming[env] = self._next_worker(self.upcoming)[env]
         return worker
@@ -160,12 +157,6 @@ class CurriculumController:
     def stage_counts(self) -> dict[int, int]:
         """How many workers are in each stage."""
         return {s: int((self.stages == s).sum()) for s in range(self.c_max + 1)}
-
-    def pop_period_stats(self) -> dict[int, tuple[float, int]]:
-        """Mean return and episode count per stage since the last call (for logging)."""
-        stats = {s: (float(np.mean(r)), len(r)) for s, r in self._period_returns.items() if r}
-        self._period_returns = {s: [] for s in range(self.c_max + 1)}
-        return stats
 
     def state_dict(self) -> dict:
         return {

@@ -36,21 +36,24 @@ SOURCE_DESC = (
 )
 
 
-def env_kwargs_for(control_mode: str, sim_backend: str) -> dict:
+def env_kwargs_for(control_mode: str, sim_backend: str, goal_thresh: Optional[float] = None) -> dict:
     # What the json's env_info records: enough for ManiSkill's replay tool to rebuild the env.
-    return dict(obs_mode="state", control_mode=control_mode, reward_mode="sparse", sim_backend=sim_backend)
+    kwargs = dict(obs_mode="state", control_mode=control_mode, reward_mode="sparse", sim_backend=sim_backend)
+    if goal_thresh is not None:
+        kwargs["goal_thresh"] = goal_thresh
+    return kwargs
 
 
 def record_attempts(
     env_id: str, seeds: Sequence[int], part_path: str, control_mode: str = "pd_ee_delta_pos",
-    sim_backend: str = "cpu", num_envs: int = 1,
+    sim_backend: str = "cpu", num_envs: int = 1, goal_thresh: Optional[float] = None,
 ) -> list[tuple[int, bool]]:
     """Run the expert once per seed, `num_envs` at a time, recording every attempt.
 
     Returns (seed, success) per attempt, in the order they lie in the part file.
     """
     part_path = Path(part_path)
-    kwargs = env_kwargs_for(control_mode, sim_backend)
+    kwargs = env_kwargs_for(control_mode, sim_backend, goal_thresh)
     env = gym.make(env_id, num_envs=num_envs, **kwargs)
     max_steps = gym_utils.find_max_episode_steps_value(env)
     env = RecordEpisode(
@@ -140,12 +143,13 @@ def default_demo_path(env_id: str, num_demos: int = 100) -> Path:
 def generate_demos(
     env_id: str, num_demos: int = 100, seed: int = 0, out: Optional[str] = None, keep_failures: bool = False,
     sim_backend: str = "cpu", num_envs: int = 256, num_workers: int = 0, chunk_size: int = 25,
-    control_mode: str = "pd_ee_delta_pos", progress: bool = True,
+    control_mode: str = "pd_ee_delta_pos", progress: bool = True, goal_thresh: Optional[float] = None,
 ) -> dict:
     """Attempt k uses episode seed `seed + k`; rounds of attempts run until `num_demos` succeed.
 
     CPU: chunks of `chunk_size` attempts over `num_workers` processes (0: one per core);
-    GPU: `num_envs` attempts at once in one process. Returns the summary of `select_demos`.
+    GPU: `num_envs` attempts at once in one process. `goal_thresh` (default: the task's) goes to
+    the task and into the json's env kwargs. Returns the summary of `select_demos`.
     """
     out = Path(out) if out else default_demo_path(env_id, num_demos)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -161,27 +165,28 @@ def generate_demos(
             next_seed += len(seeds)
             if sim_backend == "gpu":
                 part = str(parts_dir / f"part_{len(parts)}.h5")
-                rounds = [(part, record_attempts(env_id, seeds, part, control_mode, "gpu", num_envs))]
+                rounds = [(part, record_attempts(env_id, seeds, part, control_mode, "gpu", num_envs, goal_thresh))]
             else:
                 rounds = _record_on_cpu_workers(env_id, seeds, parts_dir, len(parts), control_mode,
-                                                num_workers or os.cpu_count() or 1, chunk_size)
+                                                num_workers or os.cpu_count() or 1, chunk_size, goal_thresh)
             for part, results in rounds:
                 parts.append((part, results))
                 won = sum(ok for _, ok in results)
                 successes += won
                 bar.update(min(won, num_demos - bar.n))
         bar.close()
-        summary = select_demos(parts, str(out), num_demos, keep_failures, env_kwargs_for(control_mode, sim_backend))
+        summary = select_demos(parts, str(out), num_demos, keep_failures,
+                               env_kwargs_for(control_mode, sim_backend, goal_thresh))
     finally:
         shutil.rmtree(parts_dir, ignore_errors=True)
     summary.update(out=str(out), seconds=time.time() - start_time, env_id=env_id)
     return summary
 
 
-def _record_on_cpu_workers(env_id, seeds, parts_dir, first_part, control_mode, num_workers, chunk_size):
+def _record_on_cpu_workers(env_id, seeds, parts_dir, first_part, control_mode, num_workers, chunk_size, goal_thresh):
     chunks = [seeds[i : i + chunk_size] for i in range(0, len(seeds), chunk_size)]
     names = [str(parts_dir / f"part_{first_part + i}.h5") for i in range(len(chunks))]
     with ProcessPoolExecutor(max_workers=min(num_workers, len(chunks)), mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(record_attempts, env_id, c, n, control_mode, "cpu", 1) for c, n in zip(chunks, names)]
+        futures = [pool.submit(record_attempts, env_id, c, n, control_mode, "cpu", 1, goal_thresh) for c, n in zip(chunks, names)]
         for name, future in zip(names, futures):
             yield name, future.result()

@@ -65,13 +65,16 @@ class DemoResetMixin:
         check_stages(stages, self._c_max)
         self._stages = stages.clone()
 
-    def episode_rng_state(self) -> dict:
-        """ManiSkill's per-env main and episode RNGs (they decide every unseeded reset), for checkpoints."""
+    @property
+    def episode_rng(self) -> dict:
+        """ManiSkill's per-env main and episode RNGs (they decide every unseeded reset), for checkpoints.
+        A property, so a gymnasium vector env can get and set it per worker (get_attr / set_attr)."""
         return dict(main_seed=list(self._main_seed), episode_seed=self._episode_seed.copy(),
                     main=[r.get_state() for r in self._batched_main_rng.rngs],
                     episode=[r.get_state() for r in self._batched_episode_rng.rngs])
 
-    def set_episode_rng_state(self, state: dict) -> None:
+    @episode_rng.setter
+    def episode_rng(self, state: dict) -> None:
         self._main_seed = list(state["main_seed"])
         self._episode_seed = state["episode_seed"].copy()
         for rngs, key in ((self._batched_main_rng.rngs, "main"), (self._batched_episode_rng.rngs, "episode")):

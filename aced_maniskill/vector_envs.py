@@ -28,8 +28,28 @@ class VecStep:
     success: torch.Tensor  # [N] bool: success on this step
 
 
-def env_kwargs(control_mode: str, reward_mode: str = "sparse") -> dict:
-    return dict(obs_mode="state", control_mode=control_mode, reward_mode=reward_mode)
+def env_kwargs(control_mode: str, reward_mode: str = "sparse", goal_thresh: Optional[float] = None) -> dict:
+    kwargs = dict(obs_mode="state", control_mode=control_mode, reward_mode=reward_mode)
+    if goal_thresh is not None:
+        kwargs["goal_thresh"] = goal_thresh
+    return kwargs
+
+
+class _StageCache:
+    """Pushing stages to CPU workers is an IPC round trip: skip pushes that change nothing."""
+
+    _pushed: Optional[np.ndarray] = None
+
+    def set_stages(self, stages) -> None:
+        stages = np.asarray(stages, dtype=np.int64)
+        if self._pushed is not None and np.array_equal(stages, self._pushed):
+            return
+        self._push_stages(stages)
+        self._pushed = stages.copy()
+
+    def disable_curriculum(self) -> None:
+        self._disable()
+        self._pushed = None
 
 
 class CpuEnvFactory:
@@ -39,8 +59,13 @@ class CpuEnvFactory:
         self.env_id, self.seed, self.kwargs, self.video_dir = env_id, seed, kwargs, video_dir
 
     def __call__(self):
+        import signal
+
         import aced_maniskill  # noqa: F401  (registers the tasks in the worker)
         from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+        # Ctrl-C reaches the whole process group: the training process handles it and closes us.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         from mani_skill.utils.wrappers.record import RecordEpisode
 
         # Every process's torch generator starts the same: seed each worker on its own, or
@@ -57,7 +82,7 @@ class CpuEnvFactory:
         return CPUGymWrapper(env)
 
 
-class CpuVectorEnv:
+class CpuVectorEnv(_StageCache):
     def __init__(self, env_id: str, num_envs: int, seed: int, kwargs: dict, autoreset: bool = True,
                  video_dir: Optional[str] = None):
         self.num_envs = num_envs
@@ -93,17 +118,25 @@ class CpuVectorEnv:
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.envs.call("load_curriculum_demos", path, num_demos, c_max)
 
-    def set_stages(self, stages: np.ndarray) -> None:
+    def _push_stages(self, stages: np.ndarray) -> None:
         self.envs.set_attr("curriculum_stages", [int(s) for s in stages])
 
-    def disable_curriculum(self) -> None:
+    def _disable(self) -> None:
         self.envs.call("disable_curriculum")
+
+    def episode_rng_state(self) -> list:
+        return list(self.envs.get_attr("episode_rng"))
+
+    def set_episode_rng_state(self, states: list) -> None:
+        if len(states) != self.num_envs:
+            raise ValueError(f"got episode RNG states of {len(states)} envs for {self.num_envs}")
+        self.envs.set_attr("episode_rng", list(states))
 
     def close(self) -> None:
         self.envs.close()
 
 
-class GpuVectorEnv:
+class GpuVectorEnv(_StageCache):
     def __init__(self, env_id: str, num_envs: int, seed: int, kwargs: dict, autoreset: bool = True,
                  video_dir: Optional[str] = None):
         import aced_maniskill  # noqa: F401
@@ -111,7 +144,6 @@ class GpuVectorEnv:
         from mani_skill.utils.wrappers.record import RecordEpisode
         from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-        torch.manual_seed(seed)
         kwargs = dict(kwargs)
         if video_dir is not None:
             kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
@@ -144,11 +176,17 @@ class GpuVectorEnv:
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.base.load_curriculum_demos(path, num_demos, c_max)
 
-    def set_stages(self, stages: np.ndarray) -> None:
+    def _push_stages(self, stages: np.ndarray) -> None:
         self.base.set_curriculum_stages(torch.as_tensor(stages, device=self.device))
 
-    def disable_curriculum(self) -> None:
+    def _disable(self) -> None:
         self.base.disable_curriculum()
+
+    def episode_rng_state(self) -> dict:
+        return self.base.episode_rng
+
+    def set_episode_rng_state(self, state: dict) -> None:
+        self.base.episode_rng = state
 
     def close(self) -> None:
         self.envs.close()

@@ -37,13 +37,15 @@ class Args:
     """attempts per CPU work unit (one env and part file each)"""
     control_mode: str = "pd_ee_delta_pos"
     """control mode the expert drives and the demos record"""
+    goal_thresh: Optional[float] = None
+    """success distance to the goal in m (default: the task's, 0.025; the paper used 0.05 pick, 0.04 stack)"""
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
     s = generate_demos(
         args.env_id, args.num_demos, args.seed, args.out, args.keep_failures, args.sim_backend,
-        args.num_envs, args.num_workers, args.chunk_size, args.control_mode,
+        args.num_envs, args.num_workers, args.chunk_size, args.control_mode, goal_thresh=args.goal_thresh,
     )
     print(
         f"{s['env_id']}: saved {s['num_saved']} demos to {s['out']} in {s['seconds']:.1f} s; "

@@ -4,37 +4,34 @@
 
 Variants from the same script: `--no-bc` (ACED without BC), `--no-aced` (PPO from the task's
 own initial states; with BC this is the paper's "BC + RL"), `--total-timesteps 0` (BC only),
-`--no-bc --no-aced` (plain PPO). `--checkpoint FILE --evaluate` only evaluates a saved policy.
+`--no-bc --no-aced` (plain PPO, reads no demos). `--checkpoint FILE --evaluate` only evaluates.
 """
 
 import json
-import os
 import random
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
 import torch
-import tyro
 from torch import nn
 from torch.distributions.normal import Normal
+from torch.nn import functional as F
 from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.advantages import compute_gae
 from aced_maniskill.bc import behaviour_cloning, mean_nll
-from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
-from aced_maniskill.demo_generation import default_demo_path, generate_demos
-from aced_maniskill.demos import load_demos
+from aced_maniskill.curriculum import CurriculumController
+from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
+from aced_maniskill.runs import (
+    TRAIN_EVAL_SEED_OFFSET, StopRequest, converged_at, finish_summary, load_checkpoint, make_run_dir, resume_args,
+    rng_state, save_checkpoint, set_rng_state, write_json,
+)
+from aced_maniskill.config import check_args, curriculum_workers, load_run_demos, task_defaults
+from aced_maniskill.training import EpisodeTracker
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
-
-# The paper's per-task settings (Appendix A): PPO clip, Adam lr, gradient clipping, threshold phi.
-TASK_DEFAULTS = {
-    "PickCubeBinary-v1": dict(clip_coef=0.2, learning_rate=2e-4, max_grad_norm=None, threshold=0.9),
-    "StackCubeBinary-v1": dict(clip_coef=0.05, learning_rate=1e-4, max_grad_norm=0.05, threshold=0.85),
-}
 
 
 @dataclass
@@ -44,7 +41,7 @@ class Args:
     exp_name: str = "ppo_aced"
     """name of this experiment, the start of the run name"""
     run_name: Optional[str] = None
-    """run folder name under runs/ (default: <env-id>__<exp-name>__<seed>__<time>)"""
+    """run folder name under runs/ (default: <env-id>__<exp-name>__<seed>__<time>); never overwritten"""
     seed: int = 1
     """seed of torch, numpy, python and the envs"""
     torch_deterministic: bool = True
@@ -53,6 +50,8 @@ class Args:
     """cpu: one env per worker process (AsyncVectorEnv); gpu: ManiSkill GPU sim; auto: gpu if CUDA"""
     control_mode: str = "pd_ee_delta_pos"
     """robot control mode (the demos must use the same)"""
+    goal_thresh: Optional[float] = None
+    """success distance to the goal in m (default: the task's, 0.025; the paper used 0.05 pick, 0.04 stack)"""
 
     # Demos and ACED
     demo_path: Optional[str] = None
@@ -64,23 +63,33 @@ class Args:
     c_max: int = 5
     """C_max, the number of sections each demo is divided into"""
     threshold: Optional[float] = None
-    """phi, the average return that moves an env on (default: 0.9 pick, 0.85 stack)"""
+    """phi, the average return that moves a worker on, in (0, 1] (default: 0.9 pick, 0.85 stack)"""
     window: int = 3
-    """n, the number of most recent episodes averaged"""
+    """n, the number of most recent episodes in its stage that a worker averages"""
+    curriculum_workers: Optional[int] = None
+    """W, logical curriculum workers, each with its own stage, taking turns on the envs (default: the
+    paper's 60; with 60 or more envs, one per env)"""
     check_every_steps: int = 5120
     """env steps between curriculum checks; t = this / (num_envs * num_steps) iterations, at least 1.
-    The paper's t = 120 went with 60 workers; with a few CPU workers that would wait hundreds of
+    The paper's t = 120 went with 60 workers; with a few CPU envs that would wait hundreds of
     thousands of steps between checks, so the period is set in env steps (5120 = 10 iterations of 4 x 128)"""
+    obs_norm: Literal["auto", "demos", "running"] = "auto"
+    """observation normalisation: fixed demo statistics, or running statistics of the run's own rollouts
+    (auto: demos when the run uses demos, else running)"""
 
     # Behaviour cloning
     bc: bool = True
     """warm-start the policy by behaviour cloning on the demos (--no-bc: ACED without BC)"""
-    bc_epochs: int = 1500
-    """BC epochs over all demo (obs, action) pairs (0: no BC)"""
-    bc_lr: float = 2e-4
-    """BC Adam learning rate (the paper's)"""
-    bc_batch_size: int = 64
+    bc_epochs: int = 2000
+    """most BC epochs over the demo (obs, action) pairs (0: no BC)"""
+    bc_lr: float = 1e-3
+    """BC Adam learning rate"""
+    bc_batch_size: int = 512
     """BC minibatch size"""
+    bc_heldout: float = 0.1
+    """fraction of demo pairs held out to pick the BC epoch (lowest held-out NLL)"""
+    bc_patience: int = 100
+    """stop BC after this many epochs without a lower held-out NLL (0: run every epoch)"""
 
     # PPO
     total_timesteps: int = 1_000_000
@@ -116,7 +125,7 @@ class Args:
     target_kl: Optional[float] = None
     """stop an update early past this approximate KL"""
     min_std: float = 0.1
-    """floor on the policy's std, so NLL-fitted BC policies keep exploring"""
+    """floor on the policy's std (std = min_std + softplus(param), so the gradient never vanishes)"""
 
     # Evaluation, logging, checkpoints
     num_eval_envs: Optional[int] = None
@@ -124,14 +133,15 @@ class Args:
     eval_every: int = 10
     """evaluate every this many iterations"""
     eval_episodes: int = 20
-    """episodes per evaluation during training"""
+    """episodes per evaluation during training (seeds disjoint from the final evaluation's)"""
     final_eval_episodes: int = 100
     """episodes of the final (and BC-only) evaluation"""
     eval_stages: bool = False
     """also evaluate from each curriculum stage's demo states (final-eval-episodes each), at the end and with
     --evaluate: shows whether the policy still solves what the curriculum taught it"""
     eval_seed: int = 1_000_000
-    """seed of the first evaluation episode (demos use seeds from 0)"""
+    """seed of the first final-evaluation episode (demos use seeds from 0; in-training evaluations from
+    eval-seed + 100000)"""
     capture_video: bool = False
     """save evaluation videos (mp4, 256 x 256) under the run folder"""
     save_every: int = 10
@@ -139,34 +149,34 @@ class Args:
     runs_dir: str = "runs"
     """folder of run folders"""
     resume: Optional[str] = None
-    """checkpoint to continue training from"""
+    """checkpoint to continue training from (the run keeps the checkpoint's settings)"""
     checkpoint: Optional[str] = None
     """checkpoint to evaluate (with --evaluate)"""
     evaluate: bool = False
     """only evaluate --checkpoint for final-eval-episodes episodes"""
     stop_on_convergence: bool = False
     """end training at convergence (see summary.json's steps_to_convergence), then run the final evaluation"""
+    debug: bool = False
+    """show Python tracebacks for usage errors"""
 
 
 def resolve_defaults(args: Args) -> Args:
-    if args.env_id not in TASK_DEFAULTS:
-        raise SystemExit(f"no defaults for {args.env_id}; known tasks: {sorted(TASK_DEFAULTS)}")
-    for key, value in TASK_DEFAULTS[args.env_id].items():
+    for key, value in task_defaults(args.env_id, "ppo").items():
         if getattr(args, key) is None:
             setattr(args, key, value)
-    if args.sim_backend == "auto":
-        args.sim_backend = "gpu" if torch.cuda.is_available() else "cpu"
     gpu = args.sim_backend == "gpu"
     args.num_envs = args.num_envs or (512 if gpu else 4)
     args.num_steps = args.num_steps or (50 if gpu else 128)
     args.num_eval_envs = args.num_eval_envs or (100 if gpu else 2)
     args.max_grad_norm = args.max_grad_norm or None
+    args.curriculum_workers = curriculum_workers(args.curriculum_workers, args.num_envs)
     args.run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     return args
 
 
 def make_env(args: Args, num_envs: int, seed: int, train: bool, video_dir: Optional[str] = None):
-    return make_vector_env(args.sim_backend, args.env_id, num_envs, seed, env_kwargs(args.control_mode),
+    return make_vector_env(args.sim_backend, args.env_id, num_envs, seed,
+                           env_kwargs(args.control_mode, goal_thresh=args.goal_thresh),
                            autoreset=train, video_dir=video_dir)
 
 
@@ -185,15 +195,19 @@ def mlp(in_dim: int, out_dim: int, out_std: float, hidden=(128, 64, 32)) -> nn.S
 
 
 class Agent(nn.Module):
-    """Gaussian policy with a learned, floored log-std and a value function, (128, 64, 32) each."""
+    """Gaussian policy with a learned, floored std and a value function, (128, 64, 32) each."""
 
     def __init__(self, obs_dim: int, action_dim: int, min_std: float):
         super().__init__()
         self.normalizer = ObsNormalizer(obs_dim)
         self.critic = mlp(obs_dim, 1, out_std=1.0)
         self.actor_mean = mlp(obs_dim, action_dim, out_std=0.01)
-        self.actor_logstd = nn.Parameter(torch.zeros(1, action_dim))
-        self.min_log_std = float(np.log(min_std))
+        self.min_std = min_std
+        # std = min_std + softplus(param) starts at 1 and keeps a gradient at any distance from the floor.
+        self.actor_std_param = nn.Parameter(torch.full((1, action_dim), float(np.log(np.expm1(1.0 - min_std)))))
+
+    def std(self) -> torch.Tensor:
+        return self.min_std + F.softplus(self.actor_std_param)
 
     def get_value(self, obs):
         return self.critic(self.normalizer(obs)).squeeze(-1)
@@ -203,8 +217,7 @@ class Agent(nn.Module):
 
     def _dist(self, x) -> Normal:
         mean = self.actor_mean(x)
-        log_std = self.actor_logstd.clamp(min=self.min_log_std).expand_as(mean)
-        return Normal(mean, log_std.exp())
+        return Normal(mean, self.std().expand_as(mean))
 
     def log_prob(self, obs, action):
         return self.dist(obs).log_prob(action).sum(-1)
@@ -220,34 +233,17 @@ class Agent(nn.Module):
         return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(x).squeeze(-1)
 
 
-def save_checkpoint(path: Path, **state):
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)  # atomic: a crash mid-save never leaves a broken checkpoint
-
-
-def rng_state() -> dict:
-    return dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), python=random.getstate())
-
-
-def set_rng_state(state: dict):
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-
-
-def converged_at(evals: list[dict]) -> Optional[dict]:
-    """First evaluation with success >= 0.9 on it and the one before, all envs off the curriculum."""
-    for prev, cur in zip(evals, evals[1:]):
-        if prev["success_rate"] >= 0.9 and cur["success_rate"] >= 0.9 and cur["all_normal"]:
-            return cur
-    return None
-
-
 def main(args: Args):
+    check_args(args)
+    ckpt = None
+    if args.resume:
+        ckpt = load_checkpoint(args.resume, args.env_id)
+        args = resume_args(args, ckpt["args"], Args())
     args = resolve_defaults(args)
-    run_dir = Path(args.runs_dir) / args.run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if args.evaluate and not args.checkpoint:
+        raise UsageError("--evaluate needs --checkpoint FILE (a run folder's checkpoint.pt)")
+    eval_ckpt = load_checkpoint(args.checkpoint, args.env_id) if args.evaluate else None
+    run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None or args.evaluate)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -255,18 +251,17 @@ def main(args: Args):
     device = torch.device("cuda" if args.sim_backend == "gpu" else "cpu")
 
     # Demos: states for the curriculum, (obs, action) pairs for BC, statistics for normalisation.
-    demo_path = Path(args.demo_path) if args.demo_path else default_demo_path(args.env_id)
-    if not args.demo_path and not demo_path.with_suffix(".json").exists():
-        print(f"generating the default demos {demo_path}")
-        generate_demos(args.env_id, 100, seed=0, out=str(demo_path), sim_backend=args.sim_backend)
-    demos = load_demos(demo_path, env_id=args.env_id, control_mode=args.control_mode, obs_mode="state",
-                       num_demos=args.num_demos, min_states=args.c_max + 1 if args.aced else None, device=device)
-    demo_obs, demo_actions = demos.bc_pairs()
+    # A run that uses none of these (--no-bc --no-aced, running normalisation) reads no demo file.
+    obs_norm = args.obs_norm if args.obs_norm != "auto" else ("demos" if args.aced or args.bc else "running")
+    use_bc = args.bc and args.bc_epochs > 0 and ckpt is None and not args.evaluate
+    demo_path, demos = load_run_demos(args, needed=args.aced or use_bc or obs_norm == "demos" or args.eval_stages,
+                                      device=device, c_max=args.c_max if args.aced or args.eval_stages else None)
 
     eval_envs = make_env(args, args.num_eval_envs, args.seed + 10_000, train=False,
                          video_dir=str(run_dir / "videos") if args.capture_video else None)
     agent = Agent(eval_envs.obs_dim, eval_envs.action_dim, args.min_std).to(device)
-    agent.normalizer.fit(demos.obs)
+    if obs_norm == "demos":
+        agent.normalizer.fit(demos.obs)
     policy = lambda obs: agent.act(obs.to(device))  # noqa: E731  (deterministic: the mean action)
 
     def eval_from_stages() -> dict:
@@ -276,14 +271,12 @@ def main(args: Args):
         return results
 
     if args.evaluate:
-        if not args.checkpoint:
-            raise SystemExit("--evaluate needs --checkpoint FILE")
-        agent.load_state_dict(torch.load(args.checkpoint, map_location=device, weights_only=False)["agent"])
+        agent.load_state_dict(eval_ckpt["agent"])
         result = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
         if args.eval_stages:
             result["from_stages"] = eval_from_stages()
         print(json.dumps(result, indent=2))
-        (run_dir / "eval.json").write_text(json.dumps(dict(result, checkpoint=args.checkpoint), indent=2))
+        write_json(run_dir / "eval.json", dict(result, checkpoint=args.checkpoint, global_step=eval_ckpt["global_step"]))
         eval_envs.close()
         return result
 
@@ -294,198 +287,192 @@ def main(args: Args):
     num_iterations = args.total_timesteps // batch_size
     check_period = max(1, round(args.check_every_steps / batch_size))
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    controller = CurriculumController(args.num_envs, args.c_max, args.threshold, check_period, args.window)
-    summary = dict(args=asdict(args), demo_path=str(demo_path), num_demos=demos.num_demos, check_period=check_period,
-                   evals=[], milestones={}, bc=None, switches=[], episodes_per_stage={})
+    controller = CurriculumController(args.num_envs, args.c_max, args.threshold, check_period, args.window,
+                                      num_workers=args.curriculum_workers) if args.aced else None
+    summary = dict(args=asdict(args), algo="ppo", demo_path=str(demo_path) if demos else None,
+                   num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
+                   evals=[], bc=None)
     global_step, start_iteration, elapsed_before = 0, 1, 0.0
 
-    if args.resume:
-        ckpt = torch.load(args.resume, map_location=device, weights_only=False)
-        agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        controller.load_state_dict(ckpt["controller"])
-        set_rng_state(ckpt["rng"])
-        global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
-        summary = dict(ckpt["summary"], args=asdict(args))
-        summary.setdefault("resumed_from", []).append(dict(checkpoint=args.resume, step=global_step))
-        print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}, "
-              f"stages {controller.stages.tolist()}")
-    elif args.bc and args.bc_epochs > 0:
+    if use_bc:
+        demo_obs, demo_actions = demos.bc_pairs()
         nll_before = mean_nll(agent.log_prob, demo_obs, demo_actions)
-        history = behaviour_cloning(
-            agent.log_prob, list(agent.actor_mean.parameters()) + [agent.actor_logstd], demo_obs, demo_actions,
-            args.bc_epochs, args.bc_lr, args.bc_batch_size,
-            on_epoch=lambda e, nll: writer.add_scalar("bc/nll", nll, e),
+        bc_start = time.time()
+        bc = behaviour_cloning(
+            agent.log_prob, list(agent.actor_mean.parameters()) + [agent.actor_std_param], demo_obs, demo_actions,
+            args.bc_epochs, args.bc_lr, args.bc_batch_size, args.bc_heldout, args.bc_patience,
+            on_epoch=lambda e, nll, held: (writer.add_scalar("bc/nll", nll, e), writer.add_scalar("bc/heldout_nll", held, e)),
         )
+        bc_seconds = time.time() - bc_start
         bc_eval = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
-        summary["bc"] = dict(nll_before=nll_before, nll_after=history[-1], **bc_eval)
+        summary["bc"] = dict(nll_before=nll_before, nll_after=bc.train_nll[bc.best_epoch],
+                             heldout_nll=bc.heldout_nll[bc.best_epoch] if bc.heldout_nll else None,
+                             epochs=bc.epochs, best_epoch=bc.best_epoch, seconds=bc_seconds, **bc_eval)
         writer.add_scalar("bc/eval_success_rate", bc_eval["success_rate"], 0)
-        print(f"BC: NLL {nll_before:.3f} -> {history[-1]:.3f} over {args.bc_epochs} epochs; "
-              f"success {bc_eval['success_rate']:.0%} on {args.final_eval_episodes} episodes from the true initial states")
+        print(f"BC: NLL {nll_before:.3f} -> {summary['bc']['nll_after']:.3f} (held out: {summary['bc']['heldout_nll']}), "
+              f"epoch {bc.best_epoch + 1} of {bc.epochs} kept, {bc_seconds:.1f} s; success {bc_eval['success_rate']:.0%} "
+              f"on {args.final_eval_episodes} episodes from the true initial states", flush=True)
 
     envs = make_env(args, args.num_envs, args.seed, train=True)
     if args.aced:
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
-        envs.set_stages(controller.stages)
+    tracker = EpisodeTracker(envs, controller, args.c_max, summary)
+
+    if ckpt is not None:
+        agent.load_state_dict(ckpt["agent"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        if controller is not None:
+            controller.load_state_dict(ckpt["controller"])
+        global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
+        summary = dict(ckpt["summary"], args=asdict(args))
+        tracker.summary = summary
+        summary.setdefault("resumed_from", []).append(dict(checkpoint=args.resume, step=global_step))
+        set_rng_state(ckpt["rng"], envs)
+        # New episodes from the restored env RNG streams, not the first reset's seeds again.
+        next_obs = tracker.reset(seed=None).to(device)
+        print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}", flush=True)
+    else:
+        next_obs = tracker.reset(seed=args.seed).to(device)
 
     obs_buf = torch.zeros((args.num_steps, args.num_envs, envs.obs_dim), device=device)
     actions_buf = torch.zeros((args.num_steps, args.num_envs, envs.action_dim), device=device)
     logprobs_buf, rewards_buf, values_buf, next_values_buf = (
         torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(4))
     terminated_buf, done_buf = (torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(2))
-
-    next_obs = envs.reset(seed=[args.seed + i for i in range(args.num_envs)]).to(device)
-    episode_return = torch.zeros(args.num_envs, device=device)
     start_time = time.time()
 
     def elapsed():
         return elapsed_before + time.time() - start_time
 
-    def checkpoint(iteration, name="checkpoint.pt"):
-        save_checkpoint(run_dir / name, agent=agent.state_dict(), optimizer=optimizer.state_dict(),
-                        controller=controller.state_dict(), rng=rng_state(), global_step=global_step,
-                        iteration=iteration, elapsed=elapsed(), summary=summary, args=asdict(args))
-
-    def note_milestones():
-        # First time every env has reached at least stage s (normal counts as past C_max).
-        reached = np.where(controller.stages == NORMAL_STAGE, args.c_max + 1, controller.stages)
-        for s in range(2, args.c_max + 2):
-            key = "all_normal" if s == args.c_max + 1 else f"all_at_least_stage_{s}"
-            if reached.min() >= s and key not in summary["milestones"]:
-                summary["milestones"][key] = dict(step=global_step, seconds=elapsed())
-        if (reached == args.c_max + 1).any() and "first_normal" not in summary["milestones"]:
-            summary["milestones"]["first_normal"] = dict(step=global_step, seconds=elapsed())
+    def checkpoint(iteration):
+        save_checkpoint(run_dir / "checkpoint.pt", agent=agent.state_dict(), optimizer=optimizer.state_dict(),
+                        controller=controller.state_dict() if controller else None, rng=rng_state(envs),
+                        global_step=global_step, iteration=iteration, elapsed=elapsed(), summary=summary,
+                        args=asdict(args))
 
     iteration = start_iteration - 1
-    for iteration in range(start_iteration, num_iterations + 1):
-        if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
-        rollout_start = time.time()
-        for step in range(args.num_steps):
-            global_step += args.num_envs
-            obs_buf[step] = next_obs
-            with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs)
-            out = envs.step(action)
-            with torch.no_grad():
-                # V of the true next observation: the final one where an episode just ended.
-                next_values_buf[step] = agent.get_value(out.final_obs.to(device))
-            actions_buf[step], logprobs_buf[step], values_buf[step] = action, logprob, value
-            rewards_buf[step] = out.reward.to(device)
-            terminated_buf[step] = out.terminated.to(device).float()
-            done = (out.terminated | out.truncated).to(device)
-            done_buf[step] = done.float()
-            episode_return += rewards_buf[step]
-            for env in done.nonzero().flatten().tolist():
-                stage = int(out.episode_stage[env]) if args.aced else NORMAL_STAGE
-                controller.record_episode(env, float(episode_return[env]), stage)
-                counts = summary["episodes_per_stage"]
-                counts[str(stage)] = counts.get(str(stage), 0) + 1
-            episode_return[done] = 0
-            next_obs = out.obs.to(device)
-        rollout_time = time.time() - rollout_start
-
-        advantages, returns = compute_gae(rewards_buf, values_buf, next_values_buf, terminated_buf, done_buf,
-                                          args.gamma, args.gae_lambda)
-        b_obs = obs_buf.reshape(-1, envs.obs_dim)
-        b_actions = actions_buf.reshape(-1, envs.action_dim)
-        b_logprobs, b_advantages = logprobs_buf.reshape(-1), advantages.reshape(-1)
-        b_returns, b_values = returns.reshape(-1), values_buf.reshape(-1)
-
-        clipfracs = []
-        for epoch in range(args.update_epochs):
-            b_inds = torch.randperm(batch_size, device=device)
-            for start in range(0, batch_size, minibatch_size):
-                mb = b_inds[start : start + minibatch_size]
-                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
-                logratio = newlogprob - b_logprobs[mb]
-                ratio = logratio.exp()
+    with StopRequest() as stop:
+        for iteration in range(start_iteration, num_iterations + 1):
+            if args.anneal_lr:
+                optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
+            rollout_start = time.time()
+            for step in range(args.num_steps):
+                global_step += args.num_envs
+                obs_buf[step] = next_obs
                 with torch.no_grad():
-                    approx_kl = ((ratio - 1) - logratio).mean()
-                    clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
-                mb_adv = b_advantages[mb]
-                if args.norm_adv:
-                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
-                if args.clip_vloss:
-                    v_clipped = b_values[mb] + (newvalue - b_values[mb]).clamp(-args.clip_coef, args.clip_coef)
-                    v_loss = 0.5 * torch.max((newvalue - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
-                else:
-                    v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
-                entropy_loss = entropy.mean()
-                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
-                optimizer.zero_grad()
-                loss.backward()
-                if args.max_grad_norm:
-                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                optimizer.step()
-            if args.target_kl is not None and approx_kl > args.target_kl:
+                    action, logprob, _, value = agent.get_action_and_value(next_obs)
+                out = envs.step(action)
+                with torch.no_grad():
+                    # V of the true next observation: the final one where an episode just ended.
+                    next_values_buf[step] = agent.get_value(out.final_obs.to(device))
+                actions_buf[step], logprobs_buf[step], values_buf[step] = action, logprob, value
+                rewards_buf[step] = out.reward.to(device)
+                terminated_buf[step] = out.terminated.to(device).float()
+                done_buf[step] = (out.terminated | out.truncated).to(device).float()
+                tracker.observe(out)
+                next_obs = out.obs.to(device)
+            rollout_time = time.time() - rollout_start
+
+            advantages, returns = compute_gae(rewards_buf, values_buf, next_values_buf, terminated_buf, done_buf,
+                                              args.gamma, args.gae_lambda)
+            b_obs = obs_buf.reshape(-1, envs.obs_dim)
+            b_actions = actions_buf.reshape(-1, envs.action_dim)
+            b_logprobs, b_advantages = logprobs_buf.reshape(-1), advantages.reshape(-1)
+            b_returns, b_values = returns.reshape(-1), values_buf.reshape(-1)
+
+            clipfracs = []
+            for epoch in range(args.update_epochs):
+                b_inds = torch.randperm(batch_size, device=device)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = b_inds[start : start + minibatch_size]
+                    _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
+                    logratio = newlogprob - b_logprobs[mb]
+                    ratio = logratio.exp()
+                    with torch.no_grad():
+                        approx_kl = ((ratio - 1) - logratio).mean()
+                        clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+                    mb_adv = b_advantages[mb]
+                    if args.norm_adv:
+                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+                    if args.clip_vloss:
+                        v_clipped = b_values[mb] + (newvalue - b_values[mb]).clamp(-args.clip_coef, args.clip_coef)
+                        v_loss = 0.5 * torch.max((newvalue - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
+                    else:
+                        v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
+                    entropy_loss = entropy.mean()
+                    loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+                    optimizer.zero_grad()
+                    loss.backward()
+                    if args.max_grad_norm:
+                        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                if args.target_kl is not None and approx_kl > args.target_kl:
+                    break
+            if obs_norm == "running":
+                # After the update, so the update's log-probs match the rollout's.
+                agent.normalizer.update(b_obs)
+
+            # Algorithm 1, lines 9-15: every t iterations, per worker.
+            switches = tracker.end_iteration(global_step, elapsed())
+            period = tracker.pop_period()
+
+            y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+            var_y = np.var(y_true)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+            writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+            writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+            writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+            writer.add_scalar("losses/explained_variance", np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y, global_step)
+            writer.add_scalar("charts/policy_std", agent.std().mean().item(), global_step)
+            sps = int(batch_size / (time.time() - rollout_start))
+            writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("charts/rollout_SPS", int(batch_size / rollout_time), global_step)
+            tracker.log(writer, global_step, period, switches)
+
+            status = f"it {iteration}/{num_iterations} step {global_step} SPS {sps} {tracker.status(period)}"
+            if iteration % args.eval_every == 0 or iteration == num_iterations:
+                result = evaluate(eval_envs, policy, args.eval_episodes, args.eval_seed + TRAIN_EVAL_SEED_OFFSET)
+                result.update(step=global_step, seconds=elapsed(), all_normal=tracker.all_normal)
+                summary["evals"].append(result)
+                for key in ("success_rate", "return_mean", "episode_len"):
+                    writer.add_scalar(f"eval/{key}", result[key], global_step)
+                status += f" | eval success {result['success_rate']:.2f}"
+            print(status, flush=True)
+            if iteration % args.save_every == 0:
+                checkpoint(iteration)
+            if args.stop_on_convergence and converged_at(summary["evals"]) is not None:
+                print(f"converged at step {global_step}", flush=True)
+                break
+            if stop.requested:
                 break
 
-        # Algorithm 1, lines 9-15: every t iterations, per env.
-        period = controller.pop_period_stats()
-        switches = controller.end_iteration() if args.aced else []
-        if switches:
-            envs.set_stages(controller.stages)
-            for env, old, new in switches:
-                summary["switches"].append(dict(step=global_step, env=env, old=old, new=new))
-                if args.num_envs <= 16:
-                    writer.add_scalar(f"curriculum/env_{env}_stage", new if new != NORMAL_STAGE else args.c_max + 1, global_step)
-        note_milestones()
-
-        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
-        var_y = np.var(y_true)
-        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
-        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
-        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
-        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
-        writer.add_scalar("losses/explained_variance", np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y, global_step)
-        writer.add_scalar("charts/policy_std", agent.dist(b_obs[:1]).stddev.mean().item(), global_step)
-        sps = int(args.num_envs * args.num_steps / (time.time() - rollout_start))
-        writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("charts/rollout_SPS", int(args.num_envs * args.num_steps / rollout_time), global_step)
-        writer.add_scalar("curriculum/switches", len(switches), global_step)
-        for stage, count in controller.stage_counts().items():
-            writer.add_scalar(f"curriculum/envs_in_stage_{stage}", count, global_step)
-        for stage, (mean_return, n) in period.items():
-            writer.add_scalar(f"train/success_stage_{stage}", mean_return, global_step)
-
-        status = f"it {iteration}/{num_iterations} step {global_step} SPS {sps} stages {controller.stage_counts()}"
-        if period:
-            status += " train success " + " ".join(f"s{s}:{r:.2f}({n})" for s, (r, n) in sorted(period.items()))
-        if iteration % args.eval_every == 0 or iteration == num_iterations:
-            result = evaluate(eval_envs, policy, args.eval_episodes, args.eval_seed)
-            result.update(step=global_step, seconds=elapsed(), all_normal=controller.all_normal or not args.aced)
-            summary["evals"].append(result)
-            for key in ("success_rate", "return_mean", "episode_len"):
-                writer.add_scalar(f"eval/{key}", result[key], global_step)
-            status += f" | eval success {result['success_rate']:.2f}"
-        print(status, flush=True)
-        if iteration % args.save_every == 0:
+        interrupted = stop.requested
+        if interrupted:
+            # Save what the iterations since the last checkpoint learned; the summary says it stopped early.
             checkpoint(iteration)
-        if args.stop_on_convergence and converged_at(summary["evals"]) is not None:
-            print(f"converged at step {global_step}")
-            break
+            finish_summary(summary, None, global_step, elapsed(), controller.stage_counts() if controller else {},
+                           interrupted=True)
+            write_json(run_dir / "summary.json", summary)
+            print(f"stopped by {interrupted} at step {global_step}; continue with --resume {run_dir / 'checkpoint.pt'}",
+                  flush=True)
+            envs.close()
+            eval_envs.close()
+            writer.close()
+            return summary
 
     final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
     writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
-    conv = converged_at(summary["evals"])
-    summary.update(
-        final_eval=final, total_env_steps=global_step, wall_time_seconds=elapsed(),
-        converged=conv is not None,
-        steps_to_convergence=None if conv is None else conv["step"],
-        seconds_to_convergence=None if conv is None else conv["seconds"],
-        final_stages=controller.stage_counts(),
-    )
+    finish_summary(summary, final, global_step, elapsed(), controller.stage_counts() if controller else {})
     if args.eval_stages:
         summary["final_eval_from_stages"] = eval_from_stages()
     checkpoint(iteration)
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_json(run_dir / "summary.json", summary)
     print(f"final eval: success {final['success_rate']:.0%} on {args.final_eval_episodes} episodes from the true "
           f"initial states after {global_step} env steps, {elapsed() / 60:.1f} min; "
-          f"steps to convergence: {summary['steps_to_convergence']}; run folder {run_dir}")
+          f"steps to convergence: {summary['steps_to_convergence']}; run folder {run_dir}", flush=True)
     envs.close()
     eval_envs.close()
     writer.close()
@@ -493,4 +480,4 @@ def main(args: Args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    run_cli(main, Args)

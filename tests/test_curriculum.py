@@ -147,10 +147,72 @@ def test_controller_state_dict_round_trip():
         CurriculumController(num_envs=4, c_max=5).load_state_dict(state)
 
 
-def test_period_stats_per_stage():
-    ctrl = CurriculumController(num_envs=2, c_max=5)
+def test_workers_take_turns_on_envs_and_switch_on_their_own_episodes_only():
+    rng = np.random.default_rng(0)
+    ctrl = CurriculumController(num_envs=2, c_max=3, threshold=0.9, check_period=1, window=2, num_workers=12)
+    # Env 0 runs workers 0, 2, 4, ..., 10 in turn; env 1 runs 1, 3, ..., 11.
+    assert ctrl.first_stages().tolist() == [1, 1] and ctrl.running.tolist() == [0, 1]
+    assert ctrl.upcoming.tolist() == [2, 3]
+    own = {w: [] for w in range(12)}  # (return, stage) of each worker's episodes
+    good = {0, 3, 4, 7}  # workers whose episodes succeed
+    # An episode starts in its worker's stage at that moment: the env was told env_stages() before.
+    started = ctrl.first_stages().tolist()
+    for it in range(60):
+        for env in (0, 1):
+            for _ in range(int(rng.integers(0, 3))):
+                worker = int(ctrl.running[env])
+                ret = 1.0 if worker in good else float(rng.random() < 0.3)
+                next_stage = int(ctrl.env_stages()[env])
+                assert ctrl.record_episode(env, ret, started[env]) == worker
+                own[worker].append((ret, started[env]))
+                assert int(ctrl.stages[ctrl.running[env]]) == next_stage
+                started[env] = next_stage
+        for worker, old, new in ctrl.end_iteration():
+            # A switch needs the worker's own last `window` episodes in its current stage at >= phi.
+            recent = [r for r, s in own[worker] if s == old][-2:]
+            assert len(recent) == 2 and np.mean(recent) >= 0.9
+    assert all(ctrl.stages[w] == NORMAL_STAGE for w in good)
+    moved = {s[1] for s in ctrl.switch_log}
+    assert good <= moved and ctrl.stage_counts()[NORMAL_STAGE] < 12
+
+
+def test_workers_turn_order_and_stage_at_episode_start():
+    ctrl = CurriculumController(num_envs=2, c_max=3, threshold=0.5, check_period=1, window=1, num_workers=5)
+    # Env 0 cycles 0 -> 2 -> 4 -> 0, env 1 cycles 1 -> 3 -> 1 (W need not be a multiple of N).
+    seen = [int(ctrl.running[0])]
+    for _ in range(4):
+        ctrl.record_episode(0, 0.0, 1)
+        seen.append(int(ctrl.running[0]))
+    assert seen == [0, 2, 4, 0, 2]
+    ctrl.record_episode(1, 1.0, 1)  # worker 1's episode: it qualifies
+    assert ctrl.running[1] == 3 and ctrl.upcoming[1] == 1
+    assert ctrl.env_stages().tolist() == [1, 1]
+    assert ctrl.end_iteration() == [(1, 1, 2)]
+    # Env 1's next episode is worker 1's, which now starts in stage 2: that is what the env is told.
+    assert ctrl.env_stages().tolist() == [1, 2]
+
+
+def test_controller_with_fewer_workers_than_envs_shares_them():
+    ctrl = CurriculumController(num_envs=6, c_max=2, threshold=0.9, check_period=1, window=2, num_workers=3)
+    assert ctrl.running.tolist() == [0, 1, 2, 0, 1, 2]
     ctrl.record_episode(0, 1.0, 1)
-    ctrl.record_episode(1, 0.0, 1)
-    ctrl.record_episode(1, 1.0, NORMAL_STAGE)
-    assert ctrl.pop_period_stats() == {1: (0.5, 2), 0: (1.0, 1)}
-    assert ctrl.pop_period_stats() == {}
+    ctrl.record_episode(3, 1.0, 1)  # env 3 also runs worker 0: together they fill its window
+    assert ctrl.end_iteration() == [(0, 1, 2)]
+    assert ctrl.env_stages().tolist() == [2, 1, 1, 2, 1, 1]
+
+
+def test_all_workers_state_survives_a_checkpoint():
+    ctrl = CurriculumController(num_envs=2, c_max=5, threshold=0.9, check_period=1, window=3, num_workers=12)
+    for env, ret in [(0, 1), (1, 1), (0, 1), (0, 0), (1, 1)] * 3:
+        ctrl.record_episode(env, ret, 1)
+    ctrl.end_iteration()
+    state = ctrl.state_dict()
+    other = CurriculumController(num_envs=2, c_max=5, num_workers=12)
+    other.load_state_dict(state)
+    assert other.state_dict() == state
+    for env, ret in [(1, 1), (0, 1), (1, 1), (0, 1)] * 6:
+        assert ctrl.record_episode(env, ret, 1) == other.record_episode(env, ret, 1)
+        assert ctrl.end_iteration() == other.end_iteration()
+    assert ctrl.state_dict() == other.state_dict() and len(ctrl.switch_log) > 0
+    with pytest.raises(ValueError, match="num_workers=12"):
+        CurriculumController(num_envs=2, c_max=5, num_workers=60).load_state_dict(state)

@@ -1,5 +1,7 @@
 import importlib.util
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -47,13 +49,52 @@ def test_bc_lowers_nll_and_imitates_demo_actions(pick_demos):
     with torch.no_grad():
         untrained_err = (agent.act(obs) - actions).pow(2).mean().item()
     before = mean_nll(agent.log_prob, obs, actions)
-    history = behaviour_cloning(agent.log_prob, list(agent.actor_mean.parameters()) + [agent.actor_logstd],
-                                obs, actions, epochs=300, lr=1e-3, batch_size=64)
+    params = list(agent.actor_mean.parameters()) + [agent.actor_std_param]
+    result = behaviour_cloning(agent.log_prob, params, obs, actions, epochs=300, lr=1e-3, batch_size=64,
+                               heldout_fraction=0.0, progress=False)
     after = mean_nll(agent.log_prob, obs, actions)
     with torch.no_grad():
         trained_err = (agent.act(obs) - actions).pow(2).mean().item()
-    assert after < before - 3 and history[-1] < history[0]
+    assert after < before - 3 and result.train_nll[-1] < result.train_nll[0] and result.epochs == 300
     assert trained_err < 0.2 * untrained_err
+
+
+def test_bc_early_stopping_keeps_the_best_heldout_epoch(pick_demos):
+    demos = load_demos(pick_demos[0])
+    obs, actions = demos.bc_pairs()
+    torch.manual_seed(0)
+    agent = ppo_aced.Agent(obs.shape[1], actions.shape[1], min_std=0.01)
+    agent.normalizer.fit(demos.obs)
+    params = list(agent.actor_mean.parameters()) + [agent.actor_std_param]
+    gen = torch.Generator().manual_seed(3)
+    result = behaviour_cloning(agent.log_prob, params, obs, actions, epochs=3000, lr=3e-3, batch_size=512,
+                               heldout_fraction=0.2, patience=30, generator=gen, progress=False)
+    # 8 demos overfit fast: it stops long before 3000 epochs, past the best epoch by the patience.
+    assert result.epochs < 3000 and result.epochs - 1 - result.best_epoch == 30
+    assert result.heldout_nll[result.best_epoch] == min(result.heldout_nll)
+    assert result.heldout_nll[-1] > min(result.heldout_nll)
+    # The weights kept are the best epoch's: the same split (same generator seed) gives its held-out NLL.
+    order = torch.randperm(len(obs), generator=torch.Generator().manual_seed(3))
+    held = order[: result.num_heldout]
+    assert mean_nll(agent.log_prob, obs[held], actions[held]) == pytest.approx(result.heldout_nll[result.best_epoch], abs=1e-5)
+
+
+def test_std_floor_keeps_its_gradient_near_the_floor():
+    agent = ppo_aced.Agent(5, 3, min_std=0.1)
+    with torch.no_grad():
+        agent.actor_std_param.fill_(-5.0)  # where BC's NLL drives it: std just above the floor
+    start = agent.std().detach().clone()
+    assert torch.all(start > 0.1) and torch.all(start < 0.11)
+    # A loss that wants more exploration (an entropy bonus) must reach the parameter and raise the std;
+    # a clamp at the floor would give it no gradient at all.
+    opt = torch.optim.Adam([agent.actor_std_param], lr=0.05)
+    for _ in range(50):
+        loss = -agent.dist(torch.zeros(4, 5)).entropy().sum()
+        opt.zero_grad()
+        loss.backward()
+        assert torch.all(agent.actor_std_param.grad < 0)
+        opt.step()
+    assert torch.all(agent.std() > start + 0.05)
 
 
 def test_cpu_vector_env_returns_true_final_obs_on_truncation():
@@ -129,7 +170,7 @@ def test_smoke_run_writes_logs_checkpoint_summary_and_resumes(which, pick_demos,
     path, _ = pick_demos if which == "pick" else stack_demos
     env_id = "PickCubeBinary-v1" if which == "pick" else "StackCubeBinary-v1"
     common = ["scripts/ppo_aced.py", "--env-id", env_id, "--demo-path", path, "--runs-dir", tmp_path, *SMOKE,
-              "--c-max", 3, "--threshold", 0.0, "--window", 1, "--check-every-steps", 64]
+              "--c-max", 3, "--threshold", 0.5, "--window", 1, "--check-every-steps", 64]
     run_script(*common, "--total-timesteps", 256, "--run-name", "first")
     first = tmp_path / "first"
     assert list(first.glob("events.out.tfevents.*"))
@@ -141,22 +182,63 @@ def test_smoke_run_writes_logs_checkpoint_summary_and_resumes(which, pick_demos,
 
     log = run_script(*common, "--total-timesteps", 384, "--run-name", "second", "--resume", first / "checkpoint.pt")
     assert "resumed" in log and "at iteration 4, step 256" in log
-    assert f"stages {ckpt['controller']['stages']}" in log
     resumed = torch.load(tmp_path / "second" / "checkpoint.pt", weights_only=False)
     assert resumed["global_step"] == 384 and resumed["iteration"] == 6
     assert "BC:" not in log  # the warm start is in the checkpoint, not redone
+    # The controller carried on: the first run's switches are the start of the resumed run's.
+    first_log = [tuple(s) for s in ckpt["controller"]["switch_log"]]
+    assert [tuple(s) for s in resumed["controller"]["switch_log"][: len(first_log)]] == first_log
 
 
-def test_low_threshold_moves_envs_through_the_curriculum(pick_demos, tmp_path):
+def test_low_threshold_moves_workers_on_in_a_training_run(pick_demos, tmp_path):
     run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "cur",
-               *SMOKE, "--num-steps", 64, "--total-timesteps", 1024, "--threshold", 0.0, "--window", 1,
-               "--check-every-steps", 128, "--c-max", 3)
+               *SMOKE, "--num-steps", 64, "--total-timesteps", 1024, "--threshold", 0.5, "--window", 1,
+               "--check-every-steps", 128, "--c-max", 3, "--curriculum-workers", 2, "--bc-epochs", 300)
     summary = json.loads((tmp_path / "cur" / "summary.json").read_text())
     moves = {(s["old"], s["new"]) for s in summary["switches"]}
-    assert {(1, 2), (2, 3), (3, 0)} <= moves
-    assert "all_normal" in summary["milestones"] and summary["final_stages"]["0"] == 2
-    # The workers reset from the stages pushed to them: episodes reported starting in each stage.
-    assert {"1", "2", "3", "0"} <= set(summary["episodes_per_stage"])
+    assert (1, 2) in moves
+    # The workers reset from the stages pushed to them: episodes reported starting in stage 2.
+    assert {"1", "2"} <= set(summary["episodes_per_stage"])
+
+
+def test_tracker_moves_workers_through_every_stage_with_a_policy_that_succeeds(pick_demos):
+    """A demo-replaying policy succeeds from every demo state: with the paper's phi = 0.9 every worker
+    must earn its way from stage 1 to normal resets, and each episode starts in its worker's stage."""
+    from aced_maniskill.curriculum import CurriculumController
+    from aced_maniskill.training import EpisodeTracker
+
+    path = pick_demos[0]
+    replay = DemoReplay(*load_demos(path).bc_pairs())
+    envs = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=env_kwargs("pd_ee_delta_pos"))
+    controller = CurriculumController(2, c_max=3, threshold=0.9, check_period=1, window=2, num_workers=6)
+    summary = {}
+    tracker = EpisodeTracker(envs, controller, 3, summary)
+    try:
+        envs.load_curriculum_demos(str(path), None, 3)
+        obs = tracker.reset(seed=0)
+        expected = controller.first_stages().tolist()
+        for iteration in range(60):
+            for _ in range(16):
+                out = envs.step(replay(obs))
+                done = (out.terminated | out.truncated).tolist()
+                for env in range(2):
+                    if done[env]:
+                        assert int(out.episode_stage[env]) == expected[env]
+                nxt = controller.env_stages().tolist()
+                tracker.observe(out)
+                for env in range(2):
+                    if done[env]:
+                        expected[env] = nxt[env]
+                obs = out.obs
+            tracker.end_iteration(iteration, 0.0)
+            if controller.all_normal:
+                break
+    finally:
+        envs.close()
+    assert controller.all_normal
+    per_worker = {w: [(s["old"], s["new"]) for s in summary["switches"] if s["worker"] == w] for w in range(6)}
+    assert all(moves == [(1, 2), (2, 3), (3, 0)] for moves in per_worker.values()), per_worker
+    assert {"1", "2", "3"} <= set(summary["episodes_per_stage"]) and "all_normal" in summary["milestones"]
 
 
 def test_bc_only_and_evaluate_checkpoint(pick_demos, tmp_path):
@@ -179,3 +261,71 @@ def test_capture_video_saves_evaluation_mp4(pick_demos, tmp_path):
                "--capture-video")
     videos = list((tmp_path / "vid" / "videos").glob("*.mp4"))
     assert videos and all(v.stat().st_size > 1000 for v in videos)
+
+
+def test_env_rng_state_restores_the_next_unseeded_starts():
+    kwargs = env_kwargs("pd_ee_delta_pos")
+    a = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=kwargs, autoreset=False)
+    b = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=kwargs, autoreset=False)
+    try:
+        first = a.reset(seed=[3, 4])
+        a.reset()
+        state = a.episode_rng_state()
+        expected = a.reset()
+        b.reset(seed=[90, 91])
+        b.set_episode_rng_state(state)
+        got = b.reset()
+    finally:
+        a.close(), b.close()
+    torch.testing.assert_close(got, expected)
+    assert not torch.allclose(expected, first)
+
+
+def read_events(run_dir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+
+
+def test_resume_continues_the_uninterrupted_run(pick_demos, tmp_path):
+    common = ["scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE,
+              "--c-max", 3, "--threshold", 0.5, "--window", 1, "--check-every-steps", 64, "--curriculum-workers", 6]
+    run_script(*common, "--total-timesteps", 512, "--run-name", "straight")
+    run_script(*common, "--total-timesteps", 256, "--run-name", "half")
+    log = run_script(*common, "--total-timesteps", 512, "--run-name", "rest", "--resume", tmp_path / "half" / "checkpoint.pt")
+    straight, half, rest = (torch.load(tmp_path / n / "checkpoint.pt", weights_only=False) for n in ("straight", "half", "rest"))
+    assert rest["global_step"] == straight["global_step"] == 512 and rest["iteration"] == straight["iteration"] == 8
+    # The training process's RNG streams continue exactly: sampling draws the same amount every
+    # iteration, so after 4 + 4 iterations the state is that of 8 straight ones.
+    assert torch.equal(rest["rng"]["torch"], straight["rng"]["torch"])
+    assert not torch.equal(half["rng"]["torch"], straight["rng"]["torch"])
+    assert rest["controller"]["iteration"] == straight["controller"]["iteration"] == 8
+    assert rest["controller"]["switch_log"][: len(half["controller"]["switch_log"])] == half["controller"]["switch_log"]
+    # The env workers' RNGs were restored and moved on: the resumed run's first episodes are new ones.
+    assert "resumed" in log
+    summary = json.loads((tmp_path / "rest" / "summary.json").read_text())
+    assert summary["resumed_from"][0]["step"] == 256 and summary["args"]["curriculum_workers"] == 6
+    assert summary["args"]["threshold"] == 0.5
+
+
+def test_resumed_run_refuses_changed_settings(pick_demos, tmp_path):
+    common = ["scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE]
+    run_script(*common, "--total-timesteps", 64, "--run-name", "a", "--bc-epochs", 1)
+    cmd = [*common, "--run-name", "b", "--num-envs", 3, "--resume", tmp_path / "a" / "checkpoint.pt"]
+    proc = subprocess.run([sys.executable, *map(str, cmd)], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 2 and "--num-envs 3 differs from the checkpoint's 2" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_plain_ppo_reads_no_demos_and_normalises_by_its_own_rollouts(tmp_path):
+    run_script("scripts/ppo_aced.py", "--no-bc", "--no-aced", "--demo-path", tmp_path / "missing.h5",
+               "--runs-dir", tmp_path, "--run-name", "plain", *SMOKE, "--total-timesteps", 128)
+    summary = json.loads((tmp_path / "plain" / "summary.json").read_text())
+    assert summary["obs_normalization"] == "running" and summary["num_demos"] == 0 and summary["demo_path"] is None
+    assert summary["episodes_per_stage"].keys() <= {"0"}
+    ckpt = torch.load(tmp_path / "plain" / "checkpoint.pt", weights_only=False)
+    # 2 iterations of 2 envs x 32 steps went into the statistics.
+    assert float(ckpt["agent"]["normalizer.count"]) == 128
+    assert not torch.allclose(ckpt["agent"]["normalizer.mean"], torch.zeros(42))

@@ -229,3 +229,35 @@ def test_gpu_sim_batched(env_id):
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert reward.shape == (16,) and set(reward.unique().tolist()) <= {0.0, 1.0}
     env.close()
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_starts_come_from_each_envs_episode_rng_not_torch(env_id, monkeypatch):
+    """On the GPU sim ManiSkill seeds torch once per reset with the first env's seed, so a task
+    that drew with torch would make an env's start depend on its batch; ours draw per env."""
+    env = make_env(env_id)
+    first, _ = env.reset(seed=11)
+
+    def no_torch_rng(*args, **kwargs):
+        raise AssertionError("the task drew from torch's global RNG")
+
+    for name in ("rand", "randn", "randint", "rand_like", "randperm"):
+        monkeypatch.setattr(torch, name, no_torch_rng)
+    again, _ = env.reset(seed=11)
+    other, _ = env.reset(seed=12)
+    env.close()
+    torch.testing.assert_close(again, first)
+    assert not torch.allclose(other, first)
+
+
+@cuda
+@pytest.mark.parametrize("env_id", TASKS)
+def test_gpu_start_of_an_env_depends_on_its_seed_only(env_id):
+    starts = {}
+    for num_envs in (2, 4):
+        env = make_env(env_id, num_envs=num_envs, sim_backend="gpu")
+        obs, _ = env.reset(seed=[50 + i for i in range(num_envs)][::-1])
+        starts[num_envs] = obs.cpu()
+        env.close()
+    # Seed 50 is env 1 of 2 and env 3 of 4; seed 51 is env 0 of 2 and env 2 of 4.
+    torch.testing.assert_close(starts[2][[1, 0]], starts[4][[3, 2]])

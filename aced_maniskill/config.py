@@ -1,0 +1,70 @@
+"""Settings both training scripts share: the paper's per-task defaults, checks of the command line
+that run before any expensive work, the number of curriculum workers, and the run's demos."""
+
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from aced_maniskill.demo_generation import default_demo_path, generate_demos
+from aced_maniskill.demos import DemoSet, load_demos
+from aced_maniskill.errors import UsageError
+
+# The paper's per-task settings (Appendix A): PPO clip, Adam lr, gradient clipping, threshold phi.
+TASK_DEFAULTS = {
+    "PickCubeBinary-v1": dict(clip_coef=0.2, learning_rate=2e-4, max_grad_norm=None, threshold=0.9),
+    "StackCubeBinary-v1": dict(clip_coef=0.05, learning_rate=1e-4, max_grad_norm=0.05, threshold=0.85),
+}
+PAPER_WORKERS = 60  # the paper's parallel rollout workers
+
+
+def task_defaults(env_id: str, algo: str) -> dict:
+    if env_id not in TASK_DEFAULTS:
+        raise UsageError(f"no defaults for {env_id}; known tasks: {', '.join(sorted(TASK_DEFAULTS))}")
+    defaults = dict(TASK_DEFAULTS[env_id])
+    if algo != "ppo":
+        defaults = dict(threshold=defaults["threshold"])
+    return defaults
+
+
+def curriculum_workers(requested: Optional[int], num_envs: int) -> int:
+    """W: as asked, else the paper's 60, or one per env when there are at least 60 envs."""
+    if requested is not None:
+        return requested
+    return num_envs if num_envs >= PAPER_WORKERS else PAPER_WORKERS
+
+
+def _positive(args, *names):
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None and value <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {value}")
+
+
+def check_args(args) -> None:
+    """Refuse values that would be silently wrong, before anything is built or loaded."""
+    if args.sim_backend == "auto":
+        args.sim_backend = "gpu" if torch.cuda.is_available() else "cpu"
+    if args.sim_backend == "gpu" and not torch.cuda.is_available():
+        raise UsageError("--sim-backend gpu needs CUDA, and torch finds no CUDA device here: use --sim-backend cpu")
+    task_defaults(args.env_id, "ppo")
+    _positive(args, "num_demos", "num_envs", "num_steps", "num_eval_envs", "c_max", "window", "check_every_steps",
+              "eval_every", "eval_episodes", "final_eval_episodes", "save_every", "curriculum_workers", "goal_thresh",
+              "batch_size", "utd")
+    if args.total_timesteps < 0:
+        raise UsageError(f"--total-timesteps must be 0 (no RL) or more, got {args.total_timesteps}")
+    if args.threshold is not None and not 0 < args.threshold <= 1:
+        raise UsageError(f"--threshold must lie in (0, 1] (returns are 0 or 1), got {args.threshold}")
+
+
+def load_run_demos(args, needed: bool, device, c_max: Optional[int]) -> tuple[Optional[Path], Optional[DemoSet]]:
+    """The run's demos, the default file generated if it is missing; (None, None) when not needed."""
+    if not needed:
+        return None, None
+    demo_path = Path(args.demo_path) if args.demo_path else default_demo_path(args.env_id)
+    if not args.demo_path and not demo_path.with_suffix(".json").exists():
+        print(f"generating the default demos {demo_path}", flush=True)
+        generate_demos(args.env_id, 100, seed=0, out=str(demo_path), sim_backend=args.sim_backend)
+    demos = load_demos(demo_path, env_id=args.env_id, control_mode=args.control_mode, obs_mode="state",
+                       num_demos=args.num_demos, min_states=c_max + 1 if c_max else None, device=device)
+    return demo_path, demos

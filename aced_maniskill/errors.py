@@ -1,0 +1,28 @@
+"""User-facing errors: one line that names the problem and the fix, a non-zero exit, no traceback."""
+
+import os
+import sys
+from typing import Callable, TypeVar
+
+import tyro
+
+T = TypeVar("T")
+
+
+class UsageError(ValueError):
+    """A mistake the user can fix: a bad flag value, a missing or foreign file."""
+
+
+def run_cli(main: Callable[[T], object], args_type: type[T]) -> None:
+    """Parse `args_type` with tyro and run `main`. UsageError and the demo loader's DemoError print
+    one line and exit with status 2; ACED_DEBUG=1 (or --debug where a script has it) re-raises them."""
+    from aced_maniskill.demos import DemoError  # the loader's own error type
+
+    args = tyro.cli(args_type)
+    try:
+        main(args)
+    except (UsageError, DemoError) as e:
+        if os.environ.get("ACED_DEBUG") == "1" or getattr(args, "debug", False):
+            raise
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        sys.exit(2)

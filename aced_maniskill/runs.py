@@ -1,0 +1,149 @@
+"""What every training script does around its loop: a run folder that is never overwritten,
+atomic checkpoints with every RNG, resuming with the settings in force, the convergence
+criterion, the summary file, and stopping cleanly on Ctrl-C / SIGTERM."""
+
+import json
+import os
+import random
+import signal
+from dataclasses import fields
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from aced_maniskill.errors import UsageError
+
+# Settings a resumed run may change; every other one is the checkpoint's.
+RESUMABLE_FIELDS = {
+    "total_timesteps", "run_name", "runs_dir", "resume", "eval_every", "eval_episodes", "final_eval_episodes",
+    "eval_stages", "save_every", "stop_on_convergence", "capture_video", "save_buffer", "debug",
+    # The warm start is in the checkpoint: BC settings no longer matter.
+    "bc_epochs", "bc_lr", "bc_batch_size", "bc_heldout", "bc_patience", "bc",
+}
+# In-training evaluations use seeds from here on, disjoint from the final evaluation's.
+TRAIN_EVAL_SEED_OFFSET = 100_000
+
+
+def make_run_dir(runs_dir: str, run_name: str, resuming: bool) -> Path:
+    """The run folder. A fresh run never writes into a folder that holds another run's results."""
+    path = Path(runs_dir) / run_name
+    if not resuming and path.exists() and any(path.iterdir()):
+        raise UsageError(f"run folder {path} already holds a run: continue it with --resume {path / 'checkpoint.pt'} "
+                         f"or choose another --run-name")
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def save_checkpoint(path: Path, **state) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # atomic: a crash mid-save never leaves a broken checkpoint
+
+
+def load_checkpoint(path: str, env_id: Optional[str] = None, device="cpu") -> dict:
+    """A checkpoint written by save_checkpoint, or a UsageError that says what is wrong with it."""
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"checkpoint {p} does not exist: give the checkpoint.pt of a run folder")
+    try:
+        ckpt = torch.load(p, map_location=device, weights_only=False)
+    except Exception as e:  # torch raises several types for truncated or foreign files
+        raise UsageError(f"checkpoint {p} cannot be read ({type(e).__name__}: {str(e)[:120]}): it is corrupt or "
+                         f"not a checkpoint; use another one (runs save checkpoint.pt atomically)") from None
+    if not isinstance(ckpt, dict) or "args" not in ckpt:
+        raise UsageError(f"{p} is not a training checkpoint of this project")
+    if env_id is not None and ckpt["args"].get("env_id") != env_id:
+        raise UsageError(f"checkpoint {p} was trained on {ckpt['args'].get('env_id')}, not {env_id}: "
+                         f"pass --env-id {ckpt['args'].get('env_id')}")
+    return ckpt
+
+
+def resume_args(cli, ckpt_args: dict, defaults):
+    """The settings a resumed run continues with: the checkpoint's, except RESUMABLE_FIELDS.
+    A flag given with a value other than the default and the checkpoint's is refused by name."""
+    merged = {}
+    for f in fields(cli):
+        value, saved, default = getattr(cli, f.name), ckpt_args.get(f.name), getattr(defaults, f.name)
+        if f.name in RESUMABLE_FIELDS or f.name not in ckpt_args:
+            merged[f.name] = value
+            continue
+        if value != default and value != saved:
+            flag = "--" + f.name.replace("_", "-")
+            raise UsageError(f"{flag} {value} differs from the checkpoint's {saved}: a resumed run keeps its "
+                             f"settings; drop {flag} or start a new run")
+        merged[f.name] = saved
+    return type(cli)(**merged)
+
+
+def rng_state(envs=None) -> dict:
+    state = dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), python=random.getstate(),
+                 cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None)
+    if envs is not None:
+        state["envs"] = envs.episode_rng_state()
+    return state
+
+
+def set_rng_state(state: dict, envs=None) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    if envs is not None and "envs" in state:
+        envs.set_episode_rng_state(state["envs"])
+
+
+def converged_at(evals: list[dict]) -> Optional[dict]:
+    """First evaluation with success >= 0.9 on it and the one before, every worker off the curriculum."""
+    for prev, cur in zip(evals, evals[1:]):
+        if prev["success_rate"] >= 0.9 and cur["success_rate"] >= 0.9 and cur["all_normal"]:
+            return cur
+    return None
+
+
+def finish_summary(summary: dict, final: dict, global_step: int, seconds: float, stage_counts: dict,
+                   interrupted: bool = False) -> dict:
+    conv = converged_at(summary["evals"])
+    summary.update(
+        final_eval=final, total_env_steps=global_step, wall_time_seconds=seconds, interrupted=interrupted,
+        converged=conv is not None,
+        steps_to_convergence=None if conv is None else conv["step"],
+        seconds_to_convergence=None if conv is None else conv["seconds"],
+        final_stages=stage_counts,
+    )
+    return summary
+
+
+def write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+class StopRequest:
+    """Turns SIGINT / SIGTERM into a flag the training loop checks once per iteration, so the
+    run saves a checkpoint and a summary marked interrupted before it exits. A second signal
+    stops at once."""
+
+    def __init__(self):
+        self.requested: Optional[str] = None
+        self._previous = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.requested is not None:
+            raise KeyboardInterrupt
+        self.requested = signal.Signals(signum).name
+        print(f"\n{self.requested}: finishing this iteration, then saving a checkpoint and the summary "
+              f"(send it again to stop at once)", flush=True)
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        return False

@@ -1,0 +1,125 @@
+"""The curriculum side of a training loop, shared by the PPO and SAC scripts: episode returns per
+env, finished episodes credited to their curriculum worker and stage, stages pushed to the envs
+before they reset, switches and milestones in the summary, and the logs of all of it."""
+
+from collections import defaultdict
+from typing import Optional
+
+import numpy as np
+import torch
+
+from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
+from aced_maniskill.vector_envs import VecStep
+
+
+class EpisodeTracker:
+    """`controller=None` trains from the task's own initial states only (every episode is normal)."""
+
+    def __init__(self, envs, controller: Optional[CurriculumController], c_max: int, summary: dict):
+        self.envs = envs
+        self.controller = controller
+        self.c_max = c_max
+        self.summary = summary
+        summary.setdefault("switches", [])
+        summary.setdefault("milestones", {})
+        summary.setdefault("episodes_per_stage", {})
+        self.episode_return = torch.zeros(envs.num_envs)
+        self._period = defaultdict(lambda: [0, 0.0, 0.0])  # stage -> [episodes, successes, return sum]
+
+    @property
+    def all_normal(self) -> bool:
+        return self.controller is None or self.controller.all_normal
+
+    def reset(self, seed: Optional[int]) -> torch.Tensor:
+        """Start every env's episode: from its worker's stage, seeded `seed + i`, or (seed None,
+        after a resume) from the envs' restored RNG streams."""
+        if self.controller is not None:
+            self.envs.set_stages(self.controller.first_stages())
+        obs = self.envs.reset(seed=None if seed is None else [seed + i for i in range(self.envs.num_envs)])
+        self._push_stages()
+        self.episode_return.zero_()
+        return obs
+
+    def _push_stages(self) -> None:
+        if self.controller is not None:
+            self.envs.set_stages(self.controller.env_stages())
+
+    def observe(self, step: VecStep) -> None:
+        """Count one vector-env step; credit the episodes that ended in it."""
+        self.episode_return += step.reward.cpu()
+        done = (step.terminated | step.truncated).cpu()
+        if not done.any():
+            return
+        for env in done.nonzero().flatten().tolist():
+            stage = int(step.episode_stage[env]) if self.controller is not None else NORMAL_STAGE
+            ret = float(self.episode_return[env])
+            if self.controller is not None:
+                self.controller.record_episode(env, ret, stage)
+            period = self._period[stage]
+            period[0] += 1
+            period[1] += float(step.success[env])
+            period[2] += ret
+            counts = self.summary["episodes_per_stage"]
+            counts[str(stage)] = counts.get(str(stage), 0) + 1
+        self.episode_return[done] = 0
+        self._push_stages()
+
+    def end_iteration(self, global_step: int, seconds: float) -> list[tuple[int, int, int]]:
+        """Algorithm 1, lines 9-15: the controller's check; switches go to the envs and the summary."""
+        if self.controller is None:
+            return []
+        switches = self.controller.end_iteration()
+        if switches:
+            self._push_stages()
+            for worker, old, new in switches:
+                self.summary["switches"].append(dict(step=global_step, worker=worker, old=old, new=new))
+        self._note_milestones(global_step, seconds)
+        return switches
+
+    def _note_milestones(self, global_step: int, seconds: float) -> None:
+        # First time every worker has reached at least stage s (normal counts as past C_max).
+        stages = self.controller.stages
+        reached = np.where(stages == NORMAL_STAGE, self.c_max + 1, stages)
+        milestones = self.summary["milestones"]
+        for s in range(2, self.c_max + 2):
+            key = "all_normal" if s == self.c_max + 1 else f"all_at_least_stage_{s}"
+            if reached.min() >= s and key not in milestones:
+                milestones[key] = dict(step=global_step, seconds=seconds)
+        if (reached == self.c_max + 1).any() and "first_normal" not in milestones:
+            milestones["first_normal"] = dict(step=global_step, seconds=seconds)
+
+    def pop_period(self) -> dict[int, tuple[int, float, float]]:
+        """Per stage since the last call: (episodes, success rate, mean return)."""
+        stats = {s: (n, wins / n, total / n) for s, (n, wins, total) in sorted(self._period.items())}
+        self._period.clear()
+        return stats
+
+    def log(self, writer, global_step: int, period: dict, switches: list) -> None:
+        for stage, (n, success, ret) in period.items():
+            writer.add_scalar(f"train/success_stage_{stage}", success, global_step)
+            writer.add_scalar(f"train/return_stage_{stage}", ret, global_step)
+            writer.add_scalar(f"train/episodes_stage_{stage}", n, global_step)
+        if self.controller is None:
+            return
+        writer.add_scalar("curriculum/switches", len(switches), global_step)
+        for stage, count in self.controller.stage_counts().items():
+            writer.add_scalar(f"curriculum/workers_in_stage_{stage}", count, global_step)
+        # Stage of each worker, normal drawn as C_max + 1.
+        writer.add_histogram("curriculum/worker_stages", np.where(self.controller.stages == NORMAL_STAGE,
+                                                                   self.c_max + 1, self.controller.stages),
+                             global_step, bins=np.arange(0.5, self.c_max + 2.5))
+        if self.controller.num_workers <= 16:
+            for worker, old, new in switches:
+                writer.add_scalar(f"curriculum/worker_{worker}_stage", new if new != NORMAL_STAGE else self.c_max + 1,
+                                  global_step)
+
+    def status(self, period: dict) -> str:
+        parts = []
+        if self.controller is not None:
+            counts = self.controller.stage_counts()
+            hist = " ".join(f"s{s}:{counts[s]}" for s in range(1, self.c_max + 1) if counts[s])
+            parts.append(f"workers {hist + ' ' if hist else ''}normal:{counts[NORMAL_STAGE]}")
+        if period:
+            parts.append("train success " + " ".join(
+                f"{'n' if s == NORMAL_STAGE else 's' + str(s)}:{succ:.2f}({n})" for s, (n, succ, _) in period.items()))
+        return " ".join(parts)
