@@ -49,6 +49,7 @@ class DemoSet:
     states: dict  # env-state dict ("actors"/"articulations" -> name -> [total, D])
     obs: Optional[Tree]  # [total, ...] observation at every state, if recorded
     actions: Optional[torch.Tensor]  # [total - N, A] the action taken in every non-final state
+    success: Optional[torch.Tensor] = None  # [total - N] bool: the task's success after each action, if recorded
 
     @property
     def num_demos(self) -> int:
@@ -73,6 +74,18 @@ class DemoSet:
         keep = torch.ones(int(self.num_states.sum()), dtype=torch.bool, device=self.num_states.device)
         keep[last] = False
         return tree.slice(self.obs, keep), self.actions
+
+    def transitions(self) -> dict:
+        """Every demo step as a replay transition (obs, action, reward, next obs, terminated) under the
+        binary reward: 1.0 and terminated where the step succeeded (the tasks end episodes on success)."""
+        if self.success is None:
+            raise DemoError("demo transitions need the recorded per-step success flags (traj_i/success)")
+        obs, actions = self.bc_pairs()
+        first = torch.zeros(int(self.num_states.sum()), dtype=torch.bool, device=self.num_states.device)
+        first[self.offsets] = True
+        next_obs = tree.slice(self.obs, ~first)
+        success = self.success.bool()
+        return dict(obs=obs, actions=actions, rewards=success.float(), next_obs=next_obs, terminated=success)
 
 
 def trajectory_paths(path: Union[str, Path]) -> tuple[Path, Path]:
@@ -149,7 +162,7 @@ def load_demos(
     if not traj_ids:
         raise DemoError(f"no demos selected from {h5_path}")
 
-    states, obs, actions, lengths = [], [], [], []
+    states, obs, actions, success, lengths = [], [], [], [], []
     with h5py.File(h5_path, "r") as f:
         for i in traj_ids:
             key = f"traj_{i}"
@@ -175,6 +188,7 @@ def load_demos(
                 if "actions" not in traj:
                     raise DemoError(f"{key} of {h5_path} has no actions; load with load_actions=False")
                 actions.append(torch.from_numpy(traj["actions"][:]))
+                success.append(torch.from_numpy(traj["success"][:]) if "success" in traj else None)
 
     num_states = torch.tensor(lengths, dtype=torch.long)
     offsets = torch.cumsum(num_states, 0) - num_states
@@ -189,6 +203,7 @@ def load_demos(
         states=_map(tree.cat(states), to_dev),
         obs=_map(tree.cat(obs), to_dev) if load_obs else None,
         actions=to_dev(torch.cat(actions)) if load_actions else None,
+        success=torch.cat(success).to(device) if load_actions and all(x is not None for x in success) else None,
     )
 
 

@@ -98,7 +98,15 @@ class CpuVectorEnv(_StageCache):
         return torch.from_numpy(obs).float()
 
     def step(self, actions: torch.Tensor) -> VecStep:
-        obs, reward, terminated, truncated, info = self.envs.step(actions.cpu().numpy())
+        self.step_async(actions)
+        return self.step_wait()
+
+    def step_async(self, actions: torch.Tensor) -> None:
+        """Start a step in the worker processes; the caller can compute meanwhile (e.g. gradient updates)."""
+        self.envs.step_async(actions.cpu().numpy())
+
+    def step_wait(self) -> VecStep:
+        obs, reward, terminated, truncated, info = self.envs.step_wait()
         obs = torch.from_numpy(obs).float()
         final_obs = obs.clone()
         stage = torch.full((self.num_envs,), NORMAL_STAGE, dtype=torch.long)
@@ -162,6 +170,13 @@ class GpuVectorEnv(_StageCache):
     def reset(self, seed: Union[int, Sequence[int], None] = None) -> torch.Tensor:
         obs, _ = self.envs.reset(seed=list(seed) if isinstance(seed, (list, tuple, range)) else seed)
         return obs.float()
+
+    def step_async(self, actions: torch.Tensor) -> None:
+        # One process steps the GPU sim: nothing to overlap, so the step runs in step_wait.
+        self._actions = actions
+
+    def step_wait(self) -> VecStep:
+        return self.step(self._actions)
 
     def step(self, actions: torch.Tensor) -> VecStep:
         obs, reward, terminated, truncated, info = self.envs.step(actions)

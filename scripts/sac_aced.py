@@ -1,0 +1,559 @@
+"""Off-policy ACED: SAC (or the paper's DDPG) with demo-state curricula and demos in replay.
+
+    python scripts/sac_aced.py --env-id PickCubeBinary-v1 --num-demos 5
+    python scripts/sac_aced.py --algo ddpg --num-demos 5          # the paper's ACED + DDPG row
+
+Each batch draws --demo-ratio of its transitions from a fixed buffer of the demo transitions
+(`--no-demo-replay` turns that off), the rest from the online buffer. `--no-aced` trains from the
+task's own initial states only. Success terminations are not bootstrapped; time-limit truncations
+are, from the true final observation.
+"""
+
+import json
+import random
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+from torch.utils.tensorboard import SummaryWriter
+
+from aced_maniskill.bc import behaviour_cloning
+from aced_maniskill.config import check_args, curriculum_workers, load_run_demos, task_defaults
+from aced_maniskill.curriculum import CurriculumController
+from aced_maniskill.errors import UsageError, run_cli
+from aced_maniskill.normalization import ObsNormalizer
+from aced_maniskill.replay import ReplayBuffer, sample_mixed
+from aced_maniskill.runs import (
+    TRAIN_EVAL_SEED_OFFSET, StopRequest, converged_at, finish_summary, load_checkpoint, make_run_dir, resume_args,
+    rng_state, save_checkpoint, set_rng_state, write_json,
+)
+from aced_maniskill.training import EpisodeTracker
+from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
+
+
+@dataclass
+class Args:
+    env_id: str = "PickCubeBinary-v1"
+    """task id (PickCubeBinary-v1 or StackCubeBinary-v1)"""
+    algo: Literal["sac", "ddpg"] = "sac"
+    """sac: tanh-Gaussian actor, Q ensemble, learned entropy temperature; ddpg: the paper's variant
+    (deterministic actor with Gaussian exploration noise, (128, 64, 32) networks, Adam 2e-4, target period 5)"""
+    exp_name: str = "sac_aced"
+    """name of this experiment, the start of the run name"""
+    run_name: Optional[str] = None
+    """run folder name under runs/ (default: <env-id>__<exp-name>__<seed>__<time>); never overwritten"""
+    seed: int = 1
+    """seed of torch, numpy, python and the envs"""
+    sim_backend: Literal["auto", "cpu", "gpu"] = "auto"
+    """cpu: one env per worker process (AsyncVectorEnv); gpu: ManiSkill GPU sim; auto: gpu if CUDA"""
+    control_mode: str = "pd_ee_delta_pos"
+    """robot control mode (the demos must use the same)"""
+    goal_thresh: Optional[float] = None
+    """success distance to the goal in m (default: the task's, 0.025; the paper used 0.05 pick, 0.04 stack)"""
+
+    # Demos and ACED
+    demo_path: Optional[str] = None
+    """trajectory .h5 in ManiSkill's format (default: demos/<env-id>/expert_100.h5, generated if missing)"""
+    num_demos: Optional[int] = None
+    """use the first N demos of the file (default: all)"""
+    aced: bool = True
+    """ACED curriculum resets from the demos (--no-aced: the task's own initial states only)"""
+    c_max: int = 5
+    """C_max, the number of sections each demo is divided into"""
+    threshold: Optional[float] = None
+    """phi, the average return that moves a worker on, in (0, 1] (default: 0.9 pick, 0.85 stack)"""
+    window: int = 3
+    """n, the number of most recent episodes in its stage that a worker averages"""
+    curriculum_workers: Optional[int] = None
+    """W, logical curriculum workers, each with its own stage, taking turns on the envs (default: the
+    paper's 60; with 60 or more envs, one per env)"""
+    check_every_steps: int = 5120
+    """env steps between curriculum checks (t in env steps, as in ppo_aced.py)"""
+    demo_replay: bool = True
+    """put the demo transitions in an offline buffer that every batch samples from"""
+    demo_ratio: float = 0.5
+    """fraction of each batch drawn from the demo buffer"""
+    obs_norm: Literal["auto", "demos", "running"] = "auto"
+    """observation normalisation: fixed demo statistics, or running statistics of collected transitions
+    (auto: demos when the run uses demos, else running)"""
+    bc_epochs: int = 0
+    """BC warm start of the actor (most epochs, held-out early stopping; 0: none)"""
+
+    # Off-policy learning
+    total_timesteps: int = 300_000
+    """env steps of training"""
+    num_envs: Optional[int] = None
+    """parallel envs (default: 2 on cpu, 256 on gpu)"""
+    buffer_size: int = 1_000_000
+    """online replay capacity (transitions)"""
+    batch_size: int = 256
+    """transitions per gradient update"""
+    learning_starts: int = 2000
+    """env steps of uniform random actions before learning starts"""
+    utd: float = 0.5
+    """gradient updates per env step"""
+    gamma: float = 0.9
+    """discount (short horizons with a sparse reward learn faster with 0.9)"""
+    tau: Optional[float] = None
+    """target network Polyak factor (default: 0.005 sac, 1.0 ddpg, i.e. a copy)"""
+    target_period: Optional[int] = None
+    """gradient updates between target updates (default: 1 sac, 5 ddpg, the paper's)"""
+    policy_lr: Optional[float] = None
+    """actor Adam learning rate (default: 3e-4 sac, 2e-4 ddpg)"""
+    q_lr: Optional[float] = None
+    """critic Adam learning rate (default: 3e-4 sac, 2e-4 ddpg)"""
+    policy_frequency: int = 1
+    """critic updates per actor update"""
+    num_q: Optional[int] = None
+    """critics in the ensemble (default: 2 sac, 1 ddpg; 10 with --num-min-q 2 gives the REDQ-style variant)"""
+    num_min_q: Optional[int] = None
+    """critics whose minimum forms the target, a random subset of --num-q (default: min(2, num-q))"""
+    hidden: Optional[tuple[int, ...]] = None
+    """hidden layer sizes of actor and critics (default: 256 256 sac; 128 64 32 ddpg, the paper's)"""
+    layer_norm: bool = True
+    """LayerNorm after each hidden layer of the critics"""
+    alpha: float = 0.2
+    """initial entropy temperature (SAC)"""
+    autotune: bool = True
+    """learn the entropy temperature towards a target entropy of -action_dim (SAC)"""
+    exploration_noise: float = 0.1
+    """std of the Gaussian action noise (DDPG)"""
+    torch_threads: int = 1
+    """torch threads in the training process (the env workers have their own cores)"""
+
+    # Evaluation, logging, checkpoints
+    steps_per_iteration: int = 1024
+    """env steps between status lines and logs; an iteration in the controller's sense"""
+    num_eval_envs: Optional[int] = None
+    """parallel evaluation envs (default: 2 on cpu, 100 on gpu)"""
+    eval_every: int = 10
+    """evaluate every this many iterations"""
+    eval_episodes: int = 20
+    """episodes per evaluation during training (seeds disjoint from the final evaluation's)"""
+    final_eval_episodes: int = 100
+    """episodes of the final evaluation"""
+    eval_stages: bool = False
+    """also evaluate from each curriculum stage's demo states (final-eval-episodes each), at the end and with --evaluate"""
+    eval_seed: int = 1_000_000
+    """seed of the first final-evaluation episode (in-training evaluations from eval-seed + 100000)"""
+    capture_video: bool = False
+    """save evaluation videos (mp4, 256 x 256) under the run folder"""
+    save_every: int = 10
+    """save a checkpoint every this many iterations"""
+    save_buffer: bool = False
+    """also save the online replay buffer in checkpoints (a resumed run then continues with it)"""
+    runs_dir: str = "runs"
+    """folder of run folders"""
+    resume: Optional[str] = None
+    """checkpoint to continue training from (the run keeps the checkpoint's settings)"""
+    checkpoint: Optional[str] = None
+    """checkpoint to evaluate (with --evaluate)"""
+    evaluate: bool = False
+    """only evaluate --checkpoint for final-eval-episodes episodes"""
+    stop_on_convergence: bool = False
+    """end training at convergence (summary.json's steps_to_convergence), then run the final evaluation"""
+    debug: bool = False
+    """show Python tracebacks for usage errors"""
+
+
+ALGO_DEFAULTS = {
+    "sac": dict(tau=0.005, target_period=1, policy_lr=3e-4, q_lr=3e-4, hidden=(256, 256), num_q=2),
+    "ddpg": dict(tau=1.0, target_period=5, policy_lr=2e-4, q_lr=2e-4, hidden=(128, 64, 32), num_q=1),
+}
+
+
+def resolve_defaults(args: Args) -> Args:
+    for key, value in {**task_defaults(args.env_id, "sac"), **ALGO_DEFAULTS[args.algo]}.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    gpu = args.sim_backend == "gpu"
+    args.num_envs = args.num_envs or (256 if gpu else 2)
+    args.num_eval_envs = args.num_eval_envs or (100 if gpu else 2)
+    args.curriculum_workers = curriculum_workers(args.curriculum_workers, args.num_envs)
+    args.num_min_q = args.num_min_q or min(2, args.num_q)
+    if not 1 <= args.num_min_q <= args.num_q:
+        raise UsageError(f"--num-min-q must lie in 1..--num-q ({args.num_q}), got {args.num_min_q}")
+    if not 0 <= args.demo_ratio < 1:
+        raise UsageError(f"--demo-ratio must lie in [0, 1), got {args.demo_ratio}")
+    args.run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.algo}__{args.seed}__{int(time.time())}"
+    return args
+
+
+def make_env(args: Args, num_envs: int, seed: int, train: bool, video_dir: Optional[str] = None):
+    return make_vector_env(args.sim_backend, args.env_id, num_envs, seed,
+                           env_kwargs(args.control_mode, goal_thresh=args.goal_thresh),
+                           autoreset=train, video_dir=video_dir)
+
+
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied in one batched matmul: [E, B, in] -> [E, B, out]."""
+
+    def __init__(self, ensemble: int, in_dim: int, out_dim: int):
+        super().__init__()
+        bound = 1 / np.sqrt(in_dim)
+        self.weight = nn.Parameter(torch.empty(ensemble, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(ensemble, 1, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class QEnsemble(nn.Module):
+    def __init__(self, obs_dim: int, action_dim: int, num_q: int, hidden, layer_norm: bool):
+        super().__init__()
+        layers, last = [], obs_dim + action_dim
+        for h in hidden:
+            layers += [EnsembleLinear(num_q, last, h)] + ([nn.LayerNorm(h)] if layer_norm else []) + [nn.ReLU()]
+            last = h
+        self.net = nn.Sequential(*layers, EnsembleLinear(num_q, last, 1))
+        self.num_q = num_q
+
+    def forward(self, x, action):
+        """[num_q, B] Q values of normalised observations x."""
+        inp = torch.cat([x, action], -1).unsqueeze(0).expand(self.num_q, -1, -1)
+        return self.net(inp).squeeze(-1)
+
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class Actor(nn.Module):
+    """SAC: tanh-squashed Gaussian; DDPG: deterministic tanh. Actions lie in [-1, 1] (ManiSkill's
+    normalised pd_ee_delta_pos)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden, stochastic: bool):
+        super().__init__()
+        layers, last = [], obs_dim
+        for h in hidden:
+            layers += [nn.Linear(last, h), nn.ReLU()]
+            last = h
+        self.trunk = nn.Sequential(*layers)
+        self.mean = nn.Linear(last, action_dim)
+        self.log_std = nn.Linear(last, action_dim) if stochastic else None
+
+    def forward(self, x):
+        """(action, log-prob) for normalised observations x; log-prob None for DDPG."""
+        h = self.trunk(x)
+        mean = self.mean(h)
+        if self.log_std is None:
+            return torch.tanh(mean), None
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(self.log_std(h)) + 1)
+        normal = torch.distributions.Normal(mean, log_std.exp())
+        u = normal.rsample()
+        action = torch.tanh(u)
+        # Change of variables for the tanh squash (numerically stable form).
+        log_prob = (normal.log_prob(u) - 2 * (np.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return action, log_prob
+
+    def deterministic(self, x):
+        return torch.tanh(self.mean(self.trunk(x)))
+
+    def log_prob_of(self, x, action):
+        """log pi(action | x) for BC on demo actions (clipped inside (-1, 1) for the inverse tanh)."""
+        h = self.trunk(x)
+        mean = self.mean(h)
+        if self.log_std is None:
+            return -((torch.tanh(mean) - action) ** 2).sum(-1)  # DDPG: BC as regression
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(self.log_std(h)) + 1)
+        a = action.clamp(-0.999, 0.999)
+        u = torch.atanh(a)
+        normal = torch.distributions.Normal(mean, log_std.exp())
+        return (normal.log_prob(u) - torch.log(1 - a**2 + 1e-6)).sum(-1)
+
+
+def critic_target(rewards, terminated, next_q, gamma: float, next_log_prob=None, alpha: float = 0.0):
+    """TD target r + gamma * (1 - terminated) * (min_j Q'_j(s', a') - alpha * log pi(a' | s')).
+
+    next_q: [num_min_q, B] target-critic values at the true next observation (the final one on a
+    time-limit truncation, which is bootstrapped; success terminations are not)."""
+    value = next_q.min(0).values
+    if next_log_prob is not None:
+        value = value - alpha * next_log_prob
+    return rewards + gamma * (~terminated).float() * value
+
+
+def main(args: Args):
+    check_args(args)
+    ckpt = None
+    if args.resume:
+        ckpt = load_checkpoint(args.resume, args.env_id)
+        args = resume_args(args, ckpt["args"], Args())
+    args = resolve_defaults(args)
+    if args.evaluate and not args.checkpoint:
+        raise UsageError("--evaluate needs --checkpoint FILE (a run folder's checkpoint.pt)")
+    eval_ckpt = load_checkpoint(args.checkpoint, args.env_id) if args.evaluate else None
+    run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None or args.evaluate)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    device = torch.device("cuda" if args.sim_backend == "gpu" else "cpu")
+    sac = args.algo == "sac"
+
+    obs_norm = args.obs_norm if args.obs_norm != "auto" else (
+        "demos" if args.aced or args.demo_replay or args.bc_epochs else "running")
+    needed = args.aced or args.demo_replay or args.bc_epochs > 0 or obs_norm == "demos" or args.eval_stages
+    demo_path, demos = load_run_demos(args, needed=needed, device=device,
+                                      c_max=args.c_max if args.aced or args.eval_stages else None)
+
+    eval_envs = make_env(args, args.num_eval_envs, args.seed + 10_000, train=False,
+                         video_dir=str(run_dir / "videos") if args.capture_video else None)
+    obs_dim, action_dim = eval_envs.obs_dim, eval_envs.action_dim
+    normalizer = ObsNormalizer(obs_dim).to(device)
+    if obs_norm == "demos":
+        normalizer.fit(demos.obs)
+    actor = Actor(obs_dim, action_dim, args.hidden, stochastic=sac).to(device)
+    qf = QEnsemble(obs_dim, action_dim, args.num_q, args.hidden, args.layer_norm).to(device)
+    qf_target = QEnsemble(obs_dim, action_dim, args.num_q, args.hidden, args.layer_norm).to(device)
+    qf_target.load_state_dict(qf.state_dict())
+    actor_target = Actor(obs_dim, action_dim, args.hidden, stochastic=False).to(device) if not sac else None
+    if actor_target is not None:
+        actor_target.load_state_dict(actor.state_dict())
+    q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
+    target_entropy = -float(action_dim)
+    log_alpha = torch.tensor(float(np.log(args.alpha)), device=device, requires_grad=True)
+    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
+    policy = lambda obs: actor.deterministic(normalizer(obs.to(device)))  # noqa: E731
+
+    def eval_from_stages() -> dict:
+        results = evaluate_from_stages(eval_envs, policy, str(demo_path), args.num_demos, args.c_max,
+                                       args.final_eval_episodes, args.eval_seed)
+        print("success from curriculum stages: " + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()))
+        return results
+
+    if args.evaluate:
+        actor.load_state_dict(eval_ckpt["actor"])
+        normalizer.load_state_dict(eval_ckpt["normalizer"])
+        with torch.no_grad():
+            result = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+            if args.eval_stages:
+                result["from_stages"] = eval_from_stages()
+        print(json.dumps(result, indent=2))
+        write_json(run_dir / "eval.json", dict(result, checkpoint=args.checkpoint, global_step=eval_ckpt["global_step"]))
+        eval_envs.close()
+        return result
+
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    iteration_steps = max(args.num_envs, args.steps_per_iteration // args.num_envs * args.num_envs)
+    num_iterations = args.total_timesteps // iteration_steps
+    check_period = max(1, round(args.check_every_steps / iteration_steps))
+    controller = CurriculumController(args.num_envs, args.c_max, args.threshold, check_period, args.window,
+                                      num_workers=args.curriculum_workers) if args.aced else None
+    rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device)
+    demo_rb = ReplayBuffer.from_transitions(demos.transitions(), device) if args.demo_replay else None
+    summary = dict(args=asdict(args), algo=args.algo, demo_path=str(demo_path) if demos else None,
+                   num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
+                   demo_transitions=len(demo_rb) if demo_rb else 0, evals=[], bc=None)
+    global_step, start_iteration, elapsed_before, num_updates = 0, 1, 0.0, 0
+
+    if args.bc_epochs and ckpt is None:
+        demo_obs, demo_actions = demos.bc_pairs()
+        bc = behaviour_cloning(lambda o, a: actor.log_prob_of(normalizer(o), a), actor.parameters(), demo_obs,
+                               demo_actions, args.bc_epochs)
+        bc_eval = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+        summary["bc"] = dict(epochs=bc.epochs, best_epoch=bc.best_epoch, **bc_eval)
+        print(f"BC: epoch {bc.best_epoch + 1} of {bc.epochs} kept; success {bc_eval['success_rate']:.0%} on "
+              f"{args.final_eval_episodes} episodes from the true initial states", flush=True)
+
+    envs = make_env(args, args.num_envs, args.seed, train=True)
+    if args.aced:
+        envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
+    tracker = EpisodeTracker(envs, controller, args.c_max, summary)
+
+    def networks() -> dict:
+        return dict(actor=actor.state_dict(), qf=qf.state_dict(), qf_target=qf_target.state_dict(),
+                    actor_target=actor_target.state_dict() if actor_target else None, normalizer=normalizer.state_dict(),
+                    log_alpha=log_alpha.detach().clone(), q_optimizer=q_optimizer.state_dict(),
+                    actor_optimizer=actor_optimizer.state_dict(), alpha_optimizer=alpha_optimizer.state_dict())
+
+    if ckpt is not None:
+        actor.load_state_dict(ckpt["actor"])
+        qf.load_state_dict(ckpt["qf"])
+        qf_target.load_state_dict(ckpt["qf_target"])
+        if actor_target is not None:
+            actor_target.load_state_dict(ckpt["actor_target"])
+        normalizer.load_state_dict(ckpt["normalizer"])
+        with torch.no_grad():
+            log_alpha.copy_(ckpt["log_alpha"])
+        q_optimizer.load_state_dict(ckpt["q_optimizer"])
+        actor_optimizer.load_state_dict(ckpt["actor_optimizer"])
+        alpha_optimizer.load_state_dict(ckpt["alpha_optimizer"])
+        if controller is not None:
+            controller.load_state_dict(ckpt["controller"])
+        if ckpt.get("buffer") is not None:
+            rb.load_state_dict(ckpt["buffer"])
+        global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
+        num_updates = ckpt["num_updates"]
+        summary = dict(ckpt["summary"], args=asdict(args))
+        tracker.summary = summary
+        summary.setdefault("resumed_from", []).append(dict(checkpoint=args.resume, step=global_step,
+                                                           buffer_restored=ckpt.get("buffer") is not None))
+        set_rng_state(ckpt["rng"], envs)
+        obs = tracker.reset(seed=None).to(device)
+        print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}, "
+              f"replay {len(rb)} transitions", flush=True)
+    else:
+        obs = tracker.reset(seed=args.seed).to(device)
+    start_time = time.time()
+
+    def elapsed():
+        return elapsed_before + time.time() - start_time
+
+    def checkpoint(iteration):
+        save_checkpoint(run_dir / "checkpoint.pt", **networks(),
+                        controller=controller.state_dict() if controller else None, rng=rng_state(envs),
+                        global_step=global_step, iteration=iteration, elapsed=elapsed(), num_updates=num_updates,
+                        summary=summary, args=asdict(args), buffer=rb.state_dict() if args.save_buffer else None)
+
+    def update() -> dict:
+        """One gradient update of the critics (and, every policy_frequency updates, actor and alpha)."""
+        nonlocal num_updates
+        batch = sample_mixed(rb, demo_rb, args.batch_size, args.demo_ratio)
+        x, next_x = normalizer(batch["obs"]), normalizer(batch["next_obs"])
+        alpha = log_alpha.exp().item() if sac else 0.0
+        with torch.no_grad():
+            if sac:
+                next_action, next_log_prob = actor(next_x)
+            else:
+                next_action, next_log_prob = actor_target.deterministic(next_x), None
+            subset = torch.randperm(args.num_q, device=device)[: args.num_min_q]
+            next_q = qf_target(next_x, next_action)[subset]
+            target = critic_target(batch["rewards"], batch["terminated"], next_q, args.gamma, next_log_prob, alpha)
+        q = qf(x, batch["actions"])
+        q_loss = 0.5 * ((q - target.unsqueeze(0)) ** 2).mean(1).sum()
+        q_optimizer.zero_grad()
+        q_loss.backward()
+        q_optimizer.step()
+        stats = dict(q_loss=q_loss.item(), q_mean=q.mean().item(), target_mean=target.mean().item())
+        num_updates += 1
+        if num_updates % args.policy_frequency == 0:
+            action, log_prob = actor(x)
+            q_pi = qf(x, action)
+            if sac:
+                actor_loss = (alpha * log_prob - q_pi.mean(0)).mean()
+            else:
+                actor_loss = -q_pi[0].mean()
+            actor_optimizer.zero_grad()
+            actor_loss.backward()
+            actor_optimizer.step()
+            stats["actor_loss"] = actor_loss.item()
+            if sac and args.autotune:
+                alpha_loss = -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
+                alpha_optimizer.zero_grad()
+                alpha_loss.backward()
+                alpha_optimizer.step()
+                stats["entropy"] = -log_prob.mean().item()
+        if num_updates % args.target_period == 0:
+            with torch.no_grad():
+                pairs = [(qf, qf_target)] + ([(actor, actor_target)] if actor_target is not None else [])
+                for online, target_net in pairs:
+                    for p, tp in zip(online.parameters(), target_net.parameters()):
+                        tp.lerp_(p, args.tau)
+        return stats
+
+    iteration = start_iteration - 1
+    update_credit = 0.0
+    with StopRequest() as stop:
+        for iteration in range(start_iteration, num_iterations + 1):
+            iteration_start, update_time, stats = time.time(), 0.0, {}
+            for _ in range(iteration_steps // args.num_envs):
+                with torch.no_grad():
+                    if global_step < args.learning_starts and ckpt is None:
+                        action = torch.rand((args.num_envs, action_dim), device=device) * 2 - 1
+                    elif sac:
+                        action, _ = actor(normalizer(obs))
+                    else:
+                        action = (actor.deterministic(normalizer(obs))
+                                  + torch.randn((args.num_envs, action_dim), device=device) * args.exploration_noise).clamp(-1, 1)
+                envs.step_async(action)
+                # Gradient updates run while the CPU env workers step (they use the transitions so far).
+                if global_step >= args.learning_starts and len(rb):
+                    update_credit += args.utd * args.num_envs
+                    t0 = time.time()
+                    while update_credit >= 1:
+                        stats = update()
+                        update_credit -= 1
+                    update_time += time.time() - t0
+                out = envs.step_wait()
+                final_obs = out.final_obs.to(device)
+                rb.add(obs, action, out.reward.to(device), final_obs, out.terminated.to(device))
+                if obs_norm == "running":
+                    normalizer.update(final_obs)
+                tracker.observe(out)
+                obs = out.obs.to(device)
+                global_step += args.num_envs
+
+            switches = tracker.end_iteration(global_step, elapsed())
+            period = tracker.pop_period()
+            seconds = time.time() - iteration_start
+            sps = int(iteration_steps / seconds)
+            for key, value in stats.items():
+                writer.add_scalar(f"losses/{key}", value, global_step)
+            writer.add_scalar("losses/alpha", log_alpha.exp().item() if sac else 0.0, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("charts/updates_per_second",
+                              (iteration_steps * args.utd) / update_time if update_time else 0.0, global_step)
+            writer.add_scalar("charts/num_updates", num_updates, global_step)
+            writer.add_scalar("replay/online_size", len(rb), global_step)
+            writer.add_scalar("replay/demo_size", len(demo_rb) if demo_rb else 0, global_step)
+            tracker.log(writer, global_step, period, switches)
+
+            status = f"it {iteration}/{num_iterations} step {global_step} SPS {sps} {tracker.status(period)}"
+            if "q_mean" in stats:
+                status += f" Q {stats['q_mean']:.3f}"
+            if iteration % args.eval_every == 0 or iteration == num_iterations:
+                with torch.no_grad():
+                    result = evaluate(eval_envs, policy, args.eval_episodes, args.eval_seed + TRAIN_EVAL_SEED_OFFSET)
+                result.update(step=global_step, seconds=elapsed(), all_normal=tracker.all_normal)
+                summary["evals"].append(result)
+                for key in ("success_rate", "return_mean", "episode_len"):
+                    writer.add_scalar(f"eval/{key}", result[key], global_step)
+                status += f" | eval success {result['success_rate']:.2f}"
+            print(status, flush=True)
+            if iteration % args.save_every == 0:
+                checkpoint(iteration)
+            if args.stop_on_convergence and converged_at(summary["evals"]) is not None:
+                print(f"converged at step {global_step}", flush=True)
+                break
+            if stop.requested:
+                break
+
+        if stop.requested:
+            checkpoint(iteration)
+            finish_summary(summary, None, global_step, elapsed(), controller.stage_counts() if controller else {},
+                           interrupted=True)
+            write_json(run_dir / "summary.json", summary)
+            print(f"stopped by {stop.requested} at step {global_step}; continue with --resume "
+                  f"{run_dir / 'checkpoint.pt'}", flush=True)
+            envs.close()
+            eval_envs.close()
+            writer.close()
+            return summary
+
+    with torch.no_grad():
+        final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+    writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
+    finish_summary(summary, final, global_step, elapsed(), controller.stage_counts() if controller else {})
+    summary["num_updates"] = num_updates
+    if args.eval_stages:
+        with torch.no_grad():
+            summary["final_eval_from_stages"] = eval_from_stages()
+    checkpoint(iteration)
+    write_json(run_dir / "summary.json", summary)
+    print(f"final eval: success {final['success_rate']:.0%} on {args.final_eval_episodes} episodes from the true "
+          f"initial states after {global_step} env steps, {elapsed() / 60:.1f} min; "
+          f"steps to convergence: {summary['steps_to_convergence']}; run folder {run_dir}", flush=True)
+    envs.close()
+    eval_envs.close()
+    writer.close()
+    return summary
+
+
+if __name__ == "__main__":
+    run_cli(main, Args)
