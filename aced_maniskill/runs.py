@@ -104,7 +104,8 @@ def converged_at(evals: list[dict]) -> Optional[dict]:
 
 
 def finish_summary(summary: dict, final: dict, global_step: int, seconds: float, stage_counts: dict,
-                   interrupted: bool = False) -> dict:
+                   interrupted: Optional[str] = None) -> dict:
+    """The summary's end-of-run fields; `interrupted` names the signal that stopped the run early."""
     conv = converged_at(summary["evals"])
     summary.update(
         final_eval=final, total_env_steps=global_step, wall_time_seconds=seconds, interrupted=interrupted,

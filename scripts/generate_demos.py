@@ -10,9 +10,11 @@ so the output depends on --seed only, whatever the backend, batch size or worker
 from dataclasses import dataclass
 from typing import Literal, Optional
 
-import tyro
+import gymnasium as gym
 
-from aced_maniskill.demo_generation import generate_demos
+from aced_maniskill.demo_generation import default_demo_path, generate_demos
+from aced_maniskill.demos import trajectory_paths
+from aced_maniskill.errors import UsageError, run_cli
 
 
 @dataclass
@@ -37,14 +39,26 @@ class Args:
     """attempts per CPU work unit (one env and part file each)"""
     control_mode: str = "pd_ee_delta_pos"
     """control mode the expert drives and the demos record"""
+    overwrite: bool = False
+    """replace an existing demo file at the output path"""
     goal_thresh: Optional[float] = None
     """success distance to the goal in m (default: the task's, 0.025; the paper used 0.05 pick, 0.04 stack)"""
 
 
-if __name__ == "__main__":
-    args = tyro.cli(Args)
+def main(args: Args):
+    if args.env_id not in gym.registry:
+        raise UsageError(f"unknown env id {args.env_id}: use PickCubeBinary-v1 or StackCubeBinary-v1")
+    for name in ("num_demos", "num_envs", "chunk_size"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.goal_thresh is not None and args.goal_thresh <= 0:
+        raise UsageError(f"--goal-thresh must be positive, got {args.goal_thresh}")
+    out = args.out or str(default_demo_path(args.env_id, args.num_demos))
+    existing = [p for p in trajectory_paths(out) if p.exists()]
+    if existing and not args.overwrite:
+        raise UsageError(f"{existing[0]} already exists: pass --overwrite to replace it, or choose another --out")
     s = generate_demos(
-        args.env_id, args.num_demos, args.seed, args.out, args.keep_failures, args.sim_backend,
+        args.env_id, args.num_demos, args.seed, out, args.keep_failures, args.sim_backend,
         args.num_envs, args.num_workers, args.chunk_size, args.control_mode, goal_thresh=args.goal_thresh,
     )
     print(
@@ -52,3 +66,9 @@ if __name__ == "__main__":
         f"expert success rate {s['successes']}/{s['attempts']} = {s['success_rate']:.1%}; "
         f"demo length mean {s['mean_length']:.1f}, max {s['max_length']} steps"
     )
+
+
+if __name__ == "__main__":
+    import aced_maniskill  # noqa: F401  (registers the tasks)
+
+    run_cli(main, Args)

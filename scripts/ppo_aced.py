@@ -454,7 +454,7 @@ def main(args: Args):
             # Save what the iterations since the last checkpoint learned; the summary says it stopped early.
             checkpoint(iteration)
             finish_summary(summary, None, global_step, elapsed(), controller.stage_counts() if controller else {},
-                           interrupted=True)
+                           interrupted=stop.requested)
             write_json(run_dir / "summary.json", summary)
             print(f"stopped by {interrupted} at step {global_step}; continue with --resume {run_dir / 'checkpoint.pt'}",
                   flush=True)

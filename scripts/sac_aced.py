@@ -116,8 +116,10 @@ class Args:
     """hidden layer sizes of actor and critics (default: 256 256 sac; 128 64 32 ddpg, the paper's)"""
     layer_norm: bool = True
     """LayerNorm after each hidden layer of the critics"""
-    alpha: float = 0.2
-    """initial entropy temperature (SAC)"""
+    alpha: float = 0.01
+    """initial entropy temperature (SAC). Small, because the reward is sparse: at 0.2 the entropy bonus
+    (about 0.2 x 2.7 nats a step over a 1 / (1 - gamma) horizon) outweighed the success reward of 1 and
+    the policy stayed near uniform for 20k steps while autotuning brought the temperature down"""
     autotune: bool = True
     """learn the entropy temperature towards a target entropy of -action_dim (SAC)"""
     exploration_noise: float = 0.1
@@ -527,7 +529,7 @@ def main(args: Args):
         if stop.requested:
             checkpoint(iteration)
             finish_summary(summary, None, global_step, elapsed(), controller.stage_counts() if controller else {},
-                           interrupted=True)
+                           interrupted=stop.requested)
             write_json(run_dir / "summary.json", summary)
             print(f"stopped by {stop.requested} at step {global_step}; continue with --resume "
                   f"{run_dir / 'checkpoint.pt'}", flush=True)
