@@ -94,7 +94,7 @@ def record_attempts(
 
 def select_demos(
     parts: Sequence[tuple[str, list[tuple[int, bool]]]], out_path: str, num_demos: int,
-    keep_failures: bool, env_kwargs: dict,
+    keep_failures: bool, env_kwargs: dict, generation: Optional[dict] = None,
 ) -> dict:
     """Copy the first `num_demos` successes (and, with keep_failures, the failures among them)
     in seed order from the part files into `out_path`, written under a temporary name first."""
@@ -127,6 +127,8 @@ def select_demos(
     meta = dict(meta)
     meta["env_info"] = dict(meta["env_info"], env_kwargs=env_kwargs)
     meta["episodes"] = episodes
+    if generation is not None:
+        meta["generation"] = generation
     dump_json(json_tmp, meta, indent=2)
     os.replace(h5_tmp, h5_out)
     os.replace(json_tmp, json_out)
@@ -175,8 +177,12 @@ def generate_demos(
                 successes += won
                 bar.update(min(won, num_demos - bar.n))
         bar.close()
+        # What the files depend on: the seed fixes every start, but PhysX carries solver state across the
+        # resets of one env, so the physics after the first contact also depends on how attempts were grouped.
+        generation = dict(seed=seed, sim_backend=sim_backend, keep_failures=keep_failures,
+                          **(dict(num_envs=num_envs) if sim_backend == "gpu" else dict(chunk_size=chunk_size)))
         summary = select_demos(parts, str(out), num_demos, keep_failures,
-                               env_kwargs_for(control_mode, sim_backend, goal_thresh))
+                               env_kwargs_for(control_mode, sim_backend, goal_thresh), generation)
     finally:
         shutil.rmtree(parts_dir, ignore_errors=True)
     summary.update(out=str(out), seconds=time.time() - start_time, env_id=env_id)

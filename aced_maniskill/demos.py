@@ -112,12 +112,21 @@ def load_demos(
     `min_states` rejects shorter trajectories (C_max + 1 for ACED). The file is opened read-only.
     """
     h5_path, json_path = trajectory_paths(path)
-    for p in (h5_path, json_path):
-        if not p.is_file():
-            raise DemoError(
-                f"demo file {p} does not exist; generate demos with "
-                f"'python scripts/generate_demos.py --env-id <EnvId> --out {h5_path}'"
-            )
+    if not h5_path.is_file():
+        raise DemoError(
+            f"demo file {h5_path} does not exist; generate demos with "
+            f"'python scripts/generate_demos.py --env-id <EnvId> --out {h5_path}'"
+        )
+    if not json_path.is_file():
+        raise DemoError(
+            f"{json_path} is missing: a ManiSkill trajectory file is the .h5 and the .json beside it; "
+            f"put the .json that came with {h5_path.name} back (the .h5 alone cannot be read)"
+        )
+    try:
+        h5py.File(h5_path, "r").close()
+    except OSError as e:
+        raise DemoError(f"{h5_path} is not a readable HDF5 file ({e}): it is truncated or of another format; "
+                        f"use an intact copy or generate new demos") from None
     try:
         meta = load_json(json_path)
         env_info = meta["env_info"]

@@ -68,14 +68,15 @@ class CpuEnvFactory:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         from mani_skill.utils.wrappers.record import RecordEpisode
 
-        # Every process's torch generator starts the same: seed each worker on its own, or
-        # their unseeded resets draw identical start states.
         torch.manual_seed(self.seed)
         np.random.seed(self.seed % 2**32)
         kwargs = dict(self.kwargs)
         if self.video_dir is not None:
             kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
         env = gym.make(self.env_id, **kwargs)
+        # Every worker's ManiSkill RNG starts from the same seed (2022): seed each one on its own, or
+        # their unseeded resets would draw identical start states.
+        env.reset(seed=self.seed)
         if self.video_dir is not None:
             env = RecordEpisode(env, self.video_dir, save_trajectory=False, save_video=True,
                                 info_on_video=False, avoid_overwriting_video=True)

@@ -53,6 +53,10 @@ def main(args: Args):
             raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     if args.goal_thresh is not None and args.goal_thresh <= 0:
         raise UsageError(f"--goal-thresh must be positive, got {args.goal_thresh}")
+    if args.control_mode != "pd_ee_delta_pos":
+        raise UsageError(f"the straight-line expert drives pd_ee_delta_pos, not {args.control_mode}: record in "
+                         f"pd_ee_delta_pos and convert with python -m mani_skill.trajectory.replay_trajectory "
+                         f"--traj-path <file> -c {args.control_mode} --save-traj")
     out = args.out or str(default_demo_path(args.env_id, args.num_demos))
     existing = [p for p in trajectory_paths(out) if p.exists()]
     if existing and not args.overwrite:

@@ -380,7 +380,7 @@ def main(args: Args):
             b_logprobs, b_advantages = logprobs_buf.reshape(-1), advantages.reshape(-1)
             b_returns, b_values = returns.reshape(-1), values_buf.reshape(-1)
 
-            clipfracs = []
+            clipfracs, first_ratio_dev = [], None
             for epoch in range(args.update_epochs):
                 b_inds = torch.randperm(batch_size, device=device)
                 for start in range(0, batch_size, minibatch_size):
@@ -389,6 +389,8 @@ def main(args: Args):
                     logratio = newlogprob - b_logprobs[mb]
                     ratio = logratio.exp()
                     with torch.no_grad():
+                        if first_ratio_dev is None:  # rollout and update must agree before any step
+                            first_ratio_dev = (ratio - 1).abs().max().item()
                         approx_kl = ((ratio - 1) - logratio).mean()
                         clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
                     mb_adv = b_advantages[mb]
@@ -425,6 +427,7 @@ def main(args: Args):
             writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
             writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
             writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+            writer.add_scalar("losses/first_minibatch_ratio_dev", first_ratio_dev, global_step)
             writer.add_scalar("losses/explained_variance", np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y, global_step)
             writer.add_scalar("charts/policy_std", agent.std().mean().item(), global_step)
             sps = int(batch_size / (time.time() - rollout_start))

@@ -26,10 +26,11 @@ def reported_rate(log):
 
 @pytest.fixture(scope="module")
 def pick_with_failures(demo_dir):
-    """Every attempt kept, failures included, so the reported rate can be checked against the file."""
+    """Every attempt kept, failures included, so the reported rate can be checked against the file.
+    A goal threshold of 3 mm makes the expert miss some goals (seeds 300-305: 4 of 6 succeed)."""
     out = demo_dir / "pick_all.h5"
-    log = run_script("scripts/generate_demos.py", "--env-id", "PickCubeBinary-v1", "--num-demos", 6,
-                     "--seed", 300, "--keep-failures", "--num-workers", 1, "--out", out)
+    log = run_script("scripts/generate_demos.py", "--env-id", "PickCubeBinary-v1", "--num-demos", 4,
+                     "--seed", 300, "--keep-failures", "--num-workers", 1, "--goal-thresh", 0.003, "--out", out)
     return out, log
 
 
@@ -71,8 +72,12 @@ def test_reported_success_rate_matches_saved_attempts(pick_with_failures):
     path, log = pick_with_failures
     successes, attempts = reported_rate(log)
     meta = json.load(open(path.with_suffix(".json")))
-    assert len(meta["episodes"]) == attempts
-    assert sum(ep["success"] for ep in meta["episodes"]) == successes == 6
+    assert len(meta["episodes"]) == attempts > successes
+    assert sum(ep["success"] for ep in meta["episodes"]) == successes == 4
+    # The failures are kept in seed order among the successes, and they ran to the time limit.
+    seeds = [ep["episode_seed"] for ep in meta["episodes"]]
+    assert seeds == sorted(seeds) == list(range(300, 300 + attempts))
+    assert all(ep["elapsed_steps"] == 50 for ep in meta["episodes"] if not ep["success"])
 
 
 @pytest.mark.parametrize("which", ["pick", "stack"])
@@ -174,6 +179,28 @@ def test_loader_errors(scratch_copy, tmp_path):
     with pytest.raises(DemoError, match=f"has {shortest} states but at least {shortest + 1} are needed"):
         load_demos(path, min_states=shortest + 1)
     assert (sha(path), sha(path.with_suffix(".json"))) == before
+
+
+def test_loader_errors_for_broken_files(scratch_copy, tmp_path):
+    truncated = tmp_path / "truncated.h5"
+    truncated.write_bytes(scratch_copy.read_bytes()[:5000])
+    shutil.copy(scratch_copy.with_suffix(".json"), truncated.with_suffix(".json"))
+    with pytest.raises(DemoError, match="not a readable HDF5 file .* truncated or of another format"):
+        load_demos(truncated)
+    other = tmp_path / "other.h5"
+    other.write_bytes(b"plain text, not HDF5")
+    shutil.copy(scratch_copy.with_suffix(".json"), other.with_suffix(".json"))
+    with pytest.raises(DemoError, match="not a readable HDF5 file"):
+        load_demos(other)
+    scratch_copy.with_suffix(".json").unlink()
+    with pytest.raises(DemoError, match="demo.json is missing") as err:
+        load_demos(scratch_copy)
+    assert "generate_demos" not in str(err.value)  # never suggests writing over the good .h5
+
+
+def test_json_records_what_the_demos_depend_on(pick_demos):
+    meta = json.load(open(pick_demos[0].with_suffix(".json")))
+    assert meta["generation"] == dict(seed=100, sim_backend="cpu", keep_failures=False, chunk_size=5)
 
 
 def test_loader_rejects_non_trajectory_file(tmp_path):

@@ -98,20 +98,33 @@ def test_std_floor_keeps_its_gradient_near_the_floor():
 
 
 def test_cpu_vector_env_returns_true_final_obs_on_truncation():
+    from conftest import make_env
+
+    action = torch.tensor([[0.6, -0.4, 0.5, 1.0], [0.3, 0.5, -0.2, -1.0]])  # the TCP moves every step
+    # The same episodes in a plain env: what the last observation of each must be.
+    expected, before_last = [], []
+    for i in range(2):
+        env = make_env("PickCubeBinary-v1", max_episode_steps=3)
+        env.reset(seed=i)
+        trajectory = [env.step(action[i : i + 1])[0][0] for _ in range(3)]
+        env.close()
+        expected.append(trajectory[-1])
+        before_last.append(trajectory[-2])
+    expected, before_last = torch.stack(expected), torch.stack(before_last)
     envs = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=dict(env_kwargs("pd_ee_delta_pos"), max_episode_steps=3))
     try:
-        obs = envs.reset(seed=[0, 1])
+        envs.reset(seed=[0, 1])
         for t in range(3):
-            prev = obs
-            out = envs.step(torch.zeros(2, 4))
-            obs = out.obs
-        assert out.truncated.tolist() == [True, True] and not out.terminated.any()
-        # obs is already the next episode's first observation; final_obs is where this one ended.
-        assert not torch.allclose(out.final_obs, out.obs)
-        torch.testing.assert_close(out.final_obs[:, 26:29], prev[:, 26:29], atol=1e-3, rtol=0)  # the cube did not move
-        assert out.episode_stage.tolist() == [0, 0]
+            out = envs.step(action)
     finally:
         envs.close()
+    assert out.truncated.tolist() == [True, True] and not out.terminated.any()
+    tcp = slice(19, 22)
+    torch.testing.assert_close(out.final_obs[:, tcp], expected[:, tcp], atol=1e-5, rtol=0)
+    assert (out.final_obs[:, tcp] - before_last[:, tcp]).norm(dim=1).min() > 5e-3  # an off-by-one would show
+    # obs is already the next episode's first observation.
+    assert (out.obs[:, tcp] - out.final_obs[:, tcp]).norm(dim=1).min() > 5e-3
+    assert out.episode_stage.tolist() == [0, 0]
 
 
 def test_cpu_workers_draw_different_unseeded_starts():
@@ -176,7 +189,9 @@ def test_smoke_run_writes_logs_checkpoint_summary_and_resumes(which, pick_demos,
     assert list(first.glob("events.out.tfevents.*"))
     summary = json.loads((first / "summary.json").read_text())
     assert summary["total_env_steps"] == 256 and summary["args"]["env_id"] == env_id
-    assert 0.0 <= summary["final_eval"]["success_rate"] <= 1.0 and summary["bc"]["nll_after"] < summary["bc"]["nll_before"]
+    assert summary["final_eval"]["num_episodes"] == 2 and summary["bc"]["nll_after"] < summary["bc"]["nll_before"]
+    # The rollout's log-probs and the first minibatch's agree: the ratio is exactly 1 before any update.
+    assert all(v < 1e-5 for _, v in read_events(first, "losses/first_minibatch_ratio_dev"))
     ckpt = torch.load(first / "checkpoint.pt", weights_only=False)
     assert ckpt["global_step"] == 256 and ckpt["iteration"] == 4
 
@@ -223,6 +238,8 @@ def test_tracker_moves_workers_through_every_stage_with_a_policy_that_succeeds(p
                 done = (out.terminated | out.truncated).tolist()
                 for env in range(2):
                     if done[env]:
+                        # A success ends the episode: terminated, reward 1, success in the final info.
+                        assert out.terminated[env] and out.success[env] and float(out.reward[env]) == 1.0
                         assert int(out.episode_stage[env]) == expected[env]
                 nxt = controller.env_stages().tolist()
                 tracker.observe(out)
@@ -250,7 +267,7 @@ def test_bc_only_and_evaluate_checkpoint(pick_demos, tmp_path):
                "--num-eval-envs", 1, "--final-eval-episodes", 2, "--evaluate", "--checkpoint", tmp_path / "bc" / "checkpoint.pt",
                "--eval-stages", "--c-max", 3)
     result = json.loads((tmp_path / "ev" / "eval.json").read_text())
-    assert result["num_episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0
+    assert result["num_episodes"] == 2 and result["success_rate"] in (0.0, 0.5, 1.0)
     assert sorted(result["from_stages"]) == ["1", "2", "3"]
     assert all(r["num_episodes"] == 2 for r in result["from_stages"].values())
 
@@ -325,7 +342,79 @@ def test_plain_ppo_reads_no_demos_and_normalises_by_its_own_rollouts(tmp_path):
     summary = json.loads((tmp_path / "plain" / "summary.json").read_text())
     assert summary["obs_normalization"] == "running" and summary["num_demos"] == 0 and summary["demo_path"] is None
     assert summary["episodes_per_stage"].keys() <= {"0"}
+    # Running statistics change after each update, never between a rollout and its update.
+    assert all(v < 1e-5 for _, v in read_events(tmp_path / "plain", "losses/first_minibatch_ratio_dev"))
     ckpt = torch.load(tmp_path / "plain" / "checkpoint.pt", weights_only=False)
     # 2 iterations of 2 envs x 32 steps went into the statistics.
     assert float(ckpt["agent"]["normalizer.count"]) == 128
     assert not torch.allclose(ckpt["agent"]["normalizer.mean"], torch.zeros(42))
+
+
+def test_converged_at_needs_two_evaluations_in_a_row_and_every_worker_normal():
+    from aced_maniskill.runs import converged_at
+
+    def ev(step, rate, normal=True):
+        return dict(step=step, success_rate=rate, all_normal=normal)
+
+    assert converged_at([ev(1, 0.95), ev(2, 0.5), ev(3, 0.9)]) is None
+    assert converged_at([ev(1, 0.95, False), ev(2, 0.92, False), ev(3, 0.9)])["step"] == 3
+    assert converged_at([ev(1, 0.95), ev(2, 0.91), ev(3, 1.0)])["step"] == 2
+    assert converged_at([ev(1, 0.95)]) is None
+
+
+@pytest.mark.parametrize("variant", ["--no-aced", "--no-bc"])
+def test_variants_use_what_they_say(variant, pick_demos, tmp_path):
+    run_script("scripts/ppo_aced.py", variant, "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "v",
+               *SMOKE, "--total-timesteps", 128, "--curriculum-workers", 2)
+    summary = json.loads((tmp_path / "v" / "summary.json").read_text())
+    if variant == "--no-aced":  # BC + RL: BC ran, every episode is a normal one, no curriculum at all
+        assert summary["bc"] is not None and set(summary["episodes_per_stage"]) <= {"0"}
+        assert summary["switches"] == [] and summary["final_stages"] == {}
+    else:  # ACED without BC: no warm start, episodes start from the demos
+        assert summary["bc"] is None and "1" in summary["episodes_per_stage"]
+        assert summary["obs_normalization"] == "demos"
+
+
+def test_obs_normalizer_running_statistics_match_numpy():
+    from aced_maniskill.normalization import ObsNormalizer
+
+    rng = np.random.default_rng(0)
+    data = rng.normal(3.0, [0.5, 2.0, 1e-4], size=(1000, 3)).astype(np.float32)
+    norm = ObsNormalizer(3)
+    for chunk in np.array_split(data, 7):
+        norm.update(torch.from_numpy(chunk))
+    np.testing.assert_allclose(norm.mean.numpy(), data.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.std.numpy()[:2], data.std(0, ddof=1)[:2], rtol=1e-4)
+    assert float(norm.std[2]) == pytest.approx(1e-2)  # the floor for a near-constant feature
+    x = torch.from_numpy(data[:5])
+    torch.testing.assert_close(norm(x)[:, :2], (x[:, :2] - norm.mean[:2]) / norm.std[:2])
+    assert float(norm(torch.full((1, 3), 1e6)).max()) == 10.0  # clipped
+    fixed = ObsNormalizer(3).fit(torch.from_numpy(data))
+    np.testing.assert_allclose(fixed.mean.numpy(), data.mean(0), rtol=1e-5)
+
+
+def test_resume_restores_weights_optimizer_rng_and_controller(pick_demos, tmp_path):
+    common = ["scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE,
+              "--total-timesteps", 128, "--curriculum-workers", 4]
+    run_script(*common, "--run-name", "a")
+    run_script(*common, "--run-name", "b", "--resume", tmp_path / "a" / "checkpoint.pt")  # nothing left to train
+    a, b = (torch.load(tmp_path / n / "checkpoint.pt", weights_only=False) for n in "ab")
+    assert a["agent"].keys() == b["agent"].keys()
+    assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
+    state_a, state_b = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert state_a.keys() == state_b.keys() and all(
+        torch.equal(state_a[i][k], state_b[i][k]) for i in state_a for k in state_a[i])
+    assert a["controller"] == b["controller"] and torch.equal(a["rng"]["torch"], b["rng"]["torch"])
+    assert a["rng"]["numpy"][1].tolist() == b["rng"]["numpy"][1].tolist()
+
+
+def test_stop_on_convergence_ends_at_the_second_good_evaluation(pick_demos, tmp_path, monkeypatch):
+    def perfect(envs, policy, num_episodes, seed):
+        return dict(success_rate=1.0, return_mean=1.0, episode_len=10.0, num_episodes=num_episodes)
+
+    monkeypatch.setattr(ppo_aced, "evaluate", perfect)
+    args = ppo_aced.Args(demo_path=str(pick_demos[0]), runs_dir=str(tmp_path), run_name="conv", aced=False,
+                         num_envs=2, num_steps=16, bc_epochs=1, eval_every=1, total_timesteps=320,
+                         num_eval_envs=1, stop_on_convergence=True)
+    summary = ppo_aced.main(args)
+    assert summary["steps_to_convergence"] == 64 and summary["total_env_steps"] == 64 and summary["converged"]

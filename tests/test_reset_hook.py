@@ -123,9 +123,23 @@ def test_hook_off_is_the_unchanged_task(pick_demos):
     env.close()
 
 
-def test_zero_action_after_mid_demo_reset_holds_the_arm(pick_env, pick_demos, monkeypatch):
-    base = pick_env.unwrapped
+@pytest.mark.parametrize("control_mode", ["pd_ee_target_delta_pos", "pd_joint_target_delta_pos"])
+def test_zero_action_after_mid_demo_reset_holds_the_arm(control_mode, pick_demos, monkeypatch):
+    """Target-keeping controllers add each action to the previous *target*: if the controllers were
+    reset before the demo state was set, the target would be the old pose and a zero action would
+    pull the arm away from the demo state."""
+    env = make_env("PickCubeBinary-v1", control_mode=control_mode)
+    base = env.unwrapped
+    env.reset(seed=0)
     demos = load_demos(pick_demos[0], load_actions=False)
+    # These demos were recorded under pd_ee_delta_pos, so their states carry no controller target: the
+    # layout check would refuse them here. Skipped, the target can only come from the controller reset
+    # that must follow the state being set, which is what this test probes.
+    monkeypatch.setattr(reset_hook, "check_state_layout", lambda *a, **k: None)
+    tcp_positions = demos.obs[:, 19:22].clone()
+    # This mode's observation also holds the controller target (49-D): stand-ins, the test reads poses.
+    demos.obs = torch.zeros((len(demos.obs), base.single_observation_space.shape[0]))
+    base.set_curriculum_demos(demos, C_MAX)
     qvel = demos.states["articulations"]["panda"][:, -9:-2]  # arm joint velocities
     ends = torch.zeros(int(demos.num_states.sum()), dtype=torch.bool)
     ends[demos.offsets] = True
@@ -140,16 +154,22 @@ def test_zero_action_after_mid_demo_reset_holds_the_arm(pick_env, pick_demos, mo
     monkeypatch.setattr(reset_hook, "sample_demo_starts",
                         lambda num_states, stages, c_max, uniforms: (torch.tensor([demo]), torch.tensor([index])))
     base.set_curriculum_stages(1)
-    # Leave the arm somewhere else first, so stale controller targets would show.
-    pick_env.reset(seed=5)
-    for _ in range(5):
-        pick_env.step(torch.tensor([1.0, 1.0, 1.0, -1.0]))
-    pick_env.reset(seed=6)
+    # Leave the arm somewhere else first (within reach, so the stale target would be followed).
+    env.reset(seed=5)
+    away = torch.zeros(env.action_space.shape)
+    away[:2] = torch.tensor([0.5, -0.5])
+    for _ in range(4):
+        env.step(away)
+    far = base.agent.tcp.pose.p.clone()
+    env.reset(seed=6)
     start = base.agent.tcp.pose.p.clone()
-    torch.testing.assert_close(start, demos.obs[flat, 19:22][None], atol=1e-6, rtol=0)  # tcp position
+    torch.testing.assert_close(start, tcp_positions[flat][None], atol=1e-6, rtol=0)
+    assert float(torch.linalg.norm(far - start)) > 0.05
+    zero = torch.zeros(env.action_space.shape)
     for _ in range(5):
-        pick_env.step(torch.zeros(4))
+        env.step(zero)
         assert float(torch.linalg.norm(base.agent.tcp.pose.p - start)) < 1e-3
+    env.close()
 
 
 def test_clear_errors(pick_demos, stack_demos):

@@ -57,17 +57,32 @@ def test_other_control_mode_selectable(env_id):
     env.close()
 
 
+def run_expert(env_id, **kwargs):
+    """One expert episode: the rewards, successes and terminations of every step."""
+    from aced_maniskill.expert import StraightLineExpert
+
+    env = make_env(env_id, **kwargs)
+    env.reset(seed=3)
+    expert = StraightLineExpert.for_env(env.unwrapped)
+    expert.reset()
+    steps = []
+    for _ in range(MAX_STEPS[env_id]):
+        _, reward, terminated, truncated, info = env.step(expert.act())
+        steps.append((float(reward), bool(info["success"]), bool(terminated)))
+        if terminated or truncated:
+            break
+    max_dense = env.unwrapped.max_dense_reward
+    env.close()
+    return steps, max_dense
+
+
 @pytest.mark.parametrize("env_id", TASKS)
 def test_sparse_reward_is_exactly_binary(env_id):
-    env = make_env(env_id)
-    env.reset(seed=1)
-    values = set()
-    for _ in range(30):
-        _, reward, terminated, _, info = env.step(env.action_space.sample())
-        values.add(float(reward))
-        assert float(reward) == float(info["success"])
-    assert values <= {0.0, 1.0}
-    env.close()
+    steps, _ = run_expert(env_id)
+    rewards = [r for r, _, _ in steps]
+    # The expert succeeds: 0.0 on every step before, exactly 1.0 on the success step, which terminates.
+    assert rewards[-1] == 1.0 and set(rewards[:-1]) == {0.0}
+    assert all(r == float(ok) for r, ok, _ in steps) and steps[-1][2] and not any(t for _, _, t in steps[:-1])
 
 
 def test_pick_cube_at_goal_succeeds_and_terminates(pick):
@@ -210,13 +225,14 @@ def test_grasp_flags_false_right_after_reset(env_id):
 @pytest.mark.parametrize("reward_mode", ["dense", "normalized_dense"])
 @pytest.mark.parametrize("env_id", TASKS)
 def test_dense_reward_modes(env_id, reward_mode):
-    env = make_env(env_id, reward_mode=reward_mode)
-    env.reset(seed=0)
-    rewards = [float(env.step(env.action_space.sample())[1]) for _ in range(5)]
-    assert all(np.isfinite(rewards)) and max(rewards) > 0
-    if reward_mode == "normalized_dense":
-        assert max(rewards) <= 1.0
-    env.close()
+    steps, max_dense = run_expert(env_id, reward_mode=reward_mode)
+    rewards = np.array([r for r, _, _ in steps])
+    top = max_dense if reward_mode == "dense" else 1.0
+    # The success step pays the maximum, every step before pays less, and the expert's progress pays:
+    # the second half of the episode earns more than the first.
+    assert steps[-1][1] and rewards[-1] == pytest.approx(top) and (rewards[:-1] < top).all()
+    half = len(rewards) // 2
+    assert rewards[half:-1].mean() > rewards[:half].mean() > 0
 
 
 @cuda
