@@ -15,13 +15,20 @@ TASK_DEFAULTS = {
     "PickCubeBinary-v1": dict(clip_coef=0.2, learning_rate=2e-4, max_grad_norm=None, threshold=0.9),
     "StackCubeBinary-v1": dict(clip_coef=0.05, learning_rate=1e-4, max_grad_norm=0.05, threshold=0.85),
 }
+# Any other ManiSkill task: the paper's pick-and-place settings.
+GENERIC_DEFAULTS = TASK_DEFAULTS["PickCubeBinary-v1"]
 PAPER_WORKERS = 60  # the paper's parallel rollout workers
 
 
 def task_defaults(env_id: str, algo: str) -> dict:
-    if env_id not in TASK_DEFAULTS:
-        raise UsageError(f"no defaults for {env_id}; known tasks: {', '.join(sorted(TASK_DEFAULTS))}")
-    defaults = dict(TASK_DEFAULTS[env_id])
+    import gymnasium as gym
+
+    import aced_maniskill  # noqa: F401  (registers our tasks)
+
+    if env_id not in TASK_DEFAULTS and env_id not in gym.registry:
+        raise UsageError(f"unknown env id {env_id}: use a registered ManiSkill task, e.g. PickCubeBinary-v1, "
+                         f"StackCubeBinary-v1 or PickCube-v1")
+    defaults = dict(TASK_DEFAULTS.get(env_id, GENERIC_DEFAULTS))
     if algo != "ppo":
         defaults = dict(threshold=defaults["threshold"])
     return defaults

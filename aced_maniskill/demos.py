@@ -216,6 +216,17 @@ def load_demos(
     )
 
 
+def demos_have_obs(path: Union[str, Path], traj_id: Optional[int] = None) -> bool:
+    """Whether the trajectory file records observations (ManiSkill's downloaded demos often do not)."""
+    h5_path, _ = trajectory_paths(path)
+    try:
+        with h5py.File(h5_path, "r") as f:
+            key = f"traj_{traj_id}" if traj_id is not None else next(iter(f.keys()), None)
+            return key is not None and "obs" in f[key]
+    except OSError:
+        return True  # let load_demos report the broken file
+
+
 def check_state_layout(demos: DemoSet, env_state: dict, source: str = "the demos") -> None:
     """Fail unless the demo states have the same actors, articulations and dimensions as the env."""
     want = {name: x.shape[-1] for name, x in _leaves(env_state)}

@@ -42,8 +42,13 @@ LIFT_CLEARANCE = 0.06  # carried cube clears the table (and the other cube) by t
 GRASP_STEPS = 4  # steps to close or open the gripper
 
 
+def _half_size(env) -> float:
+    # Our tasks keep a float; ManiSkill's StackCube keeps a per-axis tensor.
+    return float(torch.as_tensor(env.cube_half_size).reshape(-1)[0])
+
+
 def _travel_height(env, goal: torch.Tensor) -> torch.Tensor:
-    return torch.maximum(goal[:, 2], torch.full_like(goal[:, 2], env.cube_half_size + LIFT_CLEARANCE))
+    return torch.maximum(goal[:, 2], torch.full_like(goal[:, 2], _half_size(env) + LIFT_CLEARANCE))
 
 
 def _lift_to_travel(goal_fn):
@@ -94,7 +99,19 @@ def stack_cube_plan() -> list[Waypoint]:
     ) + pick_and_place(lambda env: env.top_cube.pose.p, lambda env: env.top_goal.pose.p, release=False)
 
 
-PLANS = {"PickCubeBinary-v1": pick_cube_plan, "StackCubeBinary-v1": stack_cube_plan}
+def maniskill_stack_cube_plan() -> list[Waypoint]:
+    """ManiSkill's StackCube-v1: cube A onto cube B, released (success needs it let go)."""
+    def on_b(env):
+        out = env.cubeB.pose.p.clone()
+        out[:, 2] += 2 * _half_size(env)
+        return out
+
+    return pick_and_place(lambda env: env.cubeA.pose.p, on_b, release=True)
+
+
+# Our tasks, and ManiSkill's own PickCube-v1 / StackCube-v1 (demos for the generic-task path).
+PLANS = {"PickCubeBinary-v1": pick_cube_plan, "StackCubeBinary-v1": stack_cube_plan,
+         "PickCube-v1": pick_cube_plan, "StackCube-v1": maniskill_stack_cube_plan}
 
 
 class StraightLineExpert:

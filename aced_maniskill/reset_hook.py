@@ -12,6 +12,7 @@ and the training process pushes one stage per worker with
 `vector_env.set_attr("curriculum_stages", [...])`.
 """
 
+import dataclasses
 from typing import Optional, Sequence, Union
 
 import torch
@@ -19,7 +20,7 @@ import torch
 from mani_skill.utils import common, tree
 
 from aced_maniskill.curriculum import NORMAL_STAGE, check_demo_lengths, check_stages, sample_demo_starts
-from aced_maniskill.demos import DemoSet, check_state_layout, load_demos
+from aced_maniskill.demos import DemoSet, check_state_layout, demos_have_obs, load_demos
 
 
 class DemoResetMixin:
@@ -28,9 +29,13 @@ class DemoResetMixin:
     _demos: Optional[DemoSet] = None
 
     def load_curriculum_demos(
-        self, path: str, num_demos: Optional[int] = None, c_max: int = 5, traj_ids: Optional[Sequence[int]] = None
+        self, path: str, num_demos: Optional[int] = None, c_max: int = 5, traj_ids: Optional[Sequence[int]] = None,
+        load_obs: Optional[bool] = None,
     ) -> int:
-        """Load demos for curriculum resets and put every env in stage 1. Returns the demo count."""
+        """Load demos for curriculum resets and put every env in stage 1. Returns the demo count.
+        The demos' recorded observations are used when the file has them (load_obs None: if present)."""
+        if load_obs is None:
+            load_obs = demos_have_obs(path, traj_ids[0] if traj_ids else None)
         demos = load_demos(
             path,
             env_id=self.spec.id if self.spec is not None else None,
@@ -38,6 +43,7 @@ class DemoResetMixin:
             obs_mode=self.obs_mode,
             num_demos=num_demos,
             traj_ids=traj_ids,
+            load_obs=load_obs,
             load_actions=False,
             device=self.device,
         )
@@ -47,8 +53,6 @@ class DemoResetMixin:
     def set_curriculum_demos(self, demos: DemoSet, c_max: int) -> None:
         check_demo_lengths(demos.num_states, c_max)
         check_state_layout(demos, self.get_state_dict(), source=f"demos for {demos.env_id}")
-        if demos.obs is None:
-            raise ValueError("curriculum resets need the demos' recorded observations (load_obs=True)")
         self._demos = demos
         self._c_max = c_max
         self._stages = torch.ones(self.num_envs, dtype=torch.long, device=self.device)
@@ -117,12 +121,15 @@ class DemoResetMixin:
         uniforms = torch.as_tensor(uniforms, dtype=torch.float32).reshape(len(env_ids), 2)
         demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max, uniforms)
         flat = self._demos.flat_index(demo_ids, indices)
-        self.scene.set_sim_state(self._demos.states_at(flat), env_ids)
+        # The task's own state API: tasks that keep extra state (goals, targets) restore it there.
+        self.set_state_dict(self._demos.states_at(flat), env_ids)
         self._episode_stage[env_ids] = stages
         # What the last reset drew, for logging and tests.
         self.last_demo_starts = (env_ids, demo_ids, indices)
-        # The observation must be the demo's: contact-based terms are stale until a sim step.
-        self._pending_demo_obs = (env_ids, self._demos.obs_at(flat))
+        # The observation must be the demo's where it was recorded: contact-based terms are stale
+        # until a sim step. Demos without observations get the task's own observation of the state.
+        if self._demos.obs is not None:
+            self._pending_demo_obs = (env_ids, self._demos.obs_at(flat))
 
     def reset(self, seed=None, options=None):
         obs, info = super().reset(seed=seed, options=options)
@@ -148,3 +155,34 @@ class DemoResetMixin:
 def with_demo_resets(task_cls: type) -> type:
     """Class decorator: the task with ACED's demo-state reset hook (off until demos are loaded)."""
     return type(task_cls.__name__, (DemoResetMixin, task_cls), {"__doc__": task_cls.__doc__, "__module__": task_cls.__module__})
+
+
+_HOOKED: dict[type, type] = {}
+
+
+def demo_reset_spec(env_id: str):
+    """A gymnasium spec for any registered ManiSkill env id whose env carries the reset hook.
+
+    The spec keeps the id, time limit and default kwargs; only its entry point builds a subclass
+    of the task with the hook (made once per task class), so nothing is registered again and
+    `env.spec.id` stays the task's, which demo files are checked against.
+    """
+    import gymnasium as gym
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    spec = gym.spec(env_id)
+    task = REGISTERED_ENVS[env_id]
+    if issubclass(task.cls, DemoResetMixin):
+        return spec
+    if task.cls not in _HOOKED:
+        _HOOKED[task.cls] = with_demo_resets(task.cls)
+    hooked = _HOOKED[task.cls]
+    return dataclasses.replace(spec, entry_point=_Builder(hooked, task.default_kwargs), vector_entry_point=None)
+
+
+class _Builder:
+    def __init__(self, cls: type, default_kwargs: dict):
+        self.cls, self.default_kwargs = cls, default_kwargs
+
+    def __call__(self, **kwargs):
+        return self.cls(**{**self.default_kwargs, **kwargs})

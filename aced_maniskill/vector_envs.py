@@ -73,7 +73,9 @@ class CpuEnvFactory:
         kwargs = dict(self.kwargs)
         if self.video_dir is not None:
             kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
-        env = gym.make(self.env_id, **kwargs)
+        from aced_maniskill.reset_hook import demo_reset_spec
+
+        env = gym.make(demo_reset_spec(self.env_id), **kwargs)
         # Every worker's ManiSkill RNG starts from the same seed (2022): seed each one on its own, or
         # their unseeded resets would draw identical start states.
         env.reset(seed=self.seed)
@@ -156,7 +158,9 @@ class GpuVectorEnv(_StageCache):
         kwargs = dict(kwargs)
         if video_dir is not None:
             kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
-        env = gym.make(env_id, num_envs=num_envs, sim_backend="gpu", **kwargs)
+        from aced_maniskill.reset_hook import demo_reset_spec
+
+        env = gym.make(demo_reset_spec(env_id), num_envs=num_envs, sim_backend="gpu", **kwargs)
         if video_dir is not None:
             env = RecordEpisode(env, video_dir, save_trajectory=False, save_video=True,
                                 max_steps_per_video=gym_utils.find_max_episode_steps_value(env),

@@ -49,3 +49,15 @@ def stack_demos(demo_dir):
     log = run_script("scripts/generate_demos.py", "--env-id", "StackCubeBinary-v1", "--num-demos", 4,
                      "--seed", 200, "--num-workers", 2, "--chunk-size", 2, "--out", out)
     return out, log
+
+
+@pytest.fixture(scope="session")
+def maniskill_demos(demo_dir):
+    """Demos of ManiSkill's own PickCube-v1 and StackCube-v1, recorded by our expert (pd_ee_delta_pos)."""
+    out = {}
+    for env_id in ("PickCube-v1", "StackCube-v1"):
+        path = demo_dir / f"{env_id}.h5"
+        run_script("scripts/generate_demos.py", "--env-id", env_id, "--num-demos", 4, "--seed", 400,
+                   "--num-workers", 2, "--chunk-size", 2, "--out", path)
+        out[env_id] = path
+    return out

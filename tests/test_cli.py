@@ -30,7 +30,7 @@ def fails(*args):
     (PPO, ["--threshold", 0], "--threshold must lie in (0, 1]"),
     (PPO, ["--c-max", 0], "--c-max must be positive"),
     (PPO, ["--window", 0], "--window must be positive"),
-    (PPO, ["--env-id", "NoSuchTask-v1"], "no defaults for NoSuchTask-v1"),
+    (PPO, ["--env-id", "NoSuchTask-v1"], "unknown env id NoSuchTask-v1"),
     (PPO, ["--evaluate"], "--evaluate needs --checkpoint"),
     (PPO, ["--evaluate", "--checkpoint", "nowhere/checkpoint.pt"], "checkpoint nowhere/checkpoint.pt does not exist"),
     (PPO, ["--resume", "nowhere/checkpoint.pt"], "checkpoint nowhere/checkpoint.pt does not exist"),
@@ -56,7 +56,7 @@ def test_demo_file_errors_are_one_line(tmp_path):
     bad = tmp_path / "bad.h5"
     bad.write_bytes(b"not hdf5")
     (tmp_path / "bad.json").write_text("{}")
-    assert "not a ManiSkill trajectory file" in fails(PPO, "--demo-path", bad, "--runs-dir", tmp_path)
+    assert "not a readable HDF5 file" in fails(PPO, "--demo-path", bad, "--runs-dir", tmp_path)
 
 
 def test_corrupt_and_foreign_checkpoints(pick_demos, tmp_path):

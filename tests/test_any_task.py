@@ -1,0 +1,107 @@
+"""ACED on ManiSkill tasks we did not write: the hook is added when the env is made, by id."""
+
+import json
+import shutil
+
+import gymnasium as gym
+import h5py
+import pytest
+import torch
+
+from aced_maniskill.demos import load_demos
+from aced_maniskill.reset_hook import DemoResetMixin, demo_reset_spec
+from conftest import run_script
+
+C_MAX = 4
+MANISKILL_TASKS = ["PickCube-v1", "StackCube-v1"]
+KWARGS = dict(obs_mode="state", control_mode="pd_ee_delta_pos", reward_mode="sparse")
+
+
+def leaves(tree, prefix=""):
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            yield from leaves(v, f"{prefix}/{k}")
+    else:
+        yield prefix, tree
+
+
+def assert_state_equal(env_state, demo_state, atol=1e-5):
+    a, b = dict(leaves(env_state)), dict(leaves(demo_state))
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k].float(), b[k].float(), atol=atol, rtol=0, msg=k)
+
+
+@pytest.mark.parametrize("env_id", MANISKILL_TASKS)
+def test_hooked_spec_keeps_the_task_and_its_id(env_id):
+    spec = demo_reset_spec(env_id)
+    env = gym.make(spec, **KWARGS)
+    assert isinstance(env.unwrapped, DemoResetMixin) and env.unwrapped.spec.id == env_id
+    env.close()
+    plain = gym.make(env_id, **KWARGS)  # the registry is untouched: the task as ManiSkill makes it
+    assert not isinstance(plain.unwrapped, DemoResetMixin)
+    plain.close()
+
+
+@pytest.mark.parametrize("env_id", MANISKILL_TASKS)
+def test_curriculum_resets_land_on_demo_states_in_their_section(env_id, maniskill_demos):
+    path = maniskill_demos[env_id]
+    demos = load_demos(path)
+    env = gym.make(demo_reset_spec(env_id), **KWARGS)
+    base = env.unwrapped
+    env.reset(seed=0)
+    base.load_curriculum_demos(str(path), c_max=C_MAX)
+    for stage in range(1, C_MAX + 1):
+        base.set_curriculum_stages(stage)
+        for k in range(3):
+            obs, info = env.reset(seed=100 * stage + k)
+            _, demo_ids, indices = base.last_demo_starts
+            d, i = int(demo_ids), int(indices)
+            interval = (int(demos.num_states[d]) - 1) // C_MAX
+            assert C_MAX - i // interval == stage
+            flat = demos.flat_index(demo_ids, indices)
+            assert_state_equal(base.get_state_dict(), demos.states_at(flat))
+            torch.testing.assert_close(obs, demos.obs[flat], atol=0, rtol=0)
+            assert int(info["curriculum_stage"]) == stage
+    # Normal-stage resets are the task's own: the same state as the plain task for the same seed.
+    base.set_curriculum_stages(0)
+    plain = gym.make(env_id, **KWARGS)
+    for seed in (7, 8):
+        plain.reset(seed=seed)
+        env.reset(seed=seed)
+        assert torch.equal(plain.unwrapped.get_state(), base.get_state())
+    plain.close()
+    env.close()
+
+
+def test_demos_without_observations_get_the_tasks_own(maniskill_demos, tmp_path):
+    src = maniskill_demos["PickCube-v1"]
+    path = tmp_path / "no_obs.h5"
+    shutil.copy(src, path)
+    shutil.copy(src.with_suffix(".json"), path.with_suffix(".json"))
+    with h5py.File(path, "a") as f:  # like ManiSkill's downloaded demos: states and actions only
+        for key in f:
+            del f[key]["obs"]
+    recorded = load_demos(src)
+    env = gym.make(demo_reset_spec("PickCube-v1"), **KWARGS)
+    base = env.unwrapped
+    env.reset(seed=0)
+    base.load_curriculum_demos(str(path), c_max=C_MAX)
+    base.set_curriculum_stages(2)
+    obs, _ = env.reset(seed=3)
+    flat = recorded.flat_index(*base.last_demo_starts[1:])
+    # The task's observation of the restored state; only the contact-based grasp flag (column 18)
+    # may be stale in it, which recorded observations avoid.
+    keep = [c for c in range(obs.shape[1]) if c != 18]
+    torch.testing.assert_close(obs[:, keep], recorded.obs[flat][:, keep], atol=1e-5, rtol=0)
+    env.close()
+
+
+def test_ppo_trains_on_maniskill_pick_cube(maniskill_demos, tmp_path):
+    run_script("scripts/ppo_aced.py", "--env-id", "PickCube-v1", "--demo-path", maniskill_demos["PickCube-v1"],
+               "--runs-dir", tmp_path, "--run-name", "ms", "--num-envs", 2, "--num-steps", 32,
+               "--total-timesteps", 256, "--eval-every", 2, "--eval-episodes", 2, "--final-eval-episodes", 2,
+               "--num-eval-envs", 1, "--bc-epochs", 5, "--c-max", C_MAX, "--curriculum-workers", 4)
+    summary = json.loads((tmp_path / "ms" / "summary.json").read_text())
+    assert summary["args"]["env_id"] == "PickCube-v1" and summary["total_env_steps"] == 256
+    assert "1" in summary["episodes_per_stage"]
