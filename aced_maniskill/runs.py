@@ -8,7 +8,7 @@ import random
 import signal
 from dataclasses import fields
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -114,6 +114,26 @@ def finish_summary(summary: dict, final: dict, global_step: int, seconds: float,
         seconds_to_convergence=None if conv is None else conv["seconds"],
         final_stages=stage_counts,
     )
+    return summary
+
+
+def end_run(run_dir: Path, summary: dict, save: Callable[[], None], global_step: int, seconds: float,
+            stage_counts: dict, final: Optional[dict] = None, from_stages: Optional[dict] = None,
+            interrupted: Optional[str] = None) -> dict:
+    """The last checkpoint and summary.json of a run: finished (with its final evaluation and, if
+    asked, the evaluation from each curriculum stage) or stopped by a signal."""
+    finish_summary(summary, final, global_step, seconds, stage_counts, interrupted)
+    if from_stages is not None:
+        summary["final_eval_from_stages"] = from_stages
+    save()
+    write_json(run_dir / "summary.json", summary)
+    if interrupted:
+        print(f"stopped by {interrupted} at step {global_step}; continue with --resume {run_dir / 'checkpoint.pt'}",
+              flush=True)
+    else:
+        print(f"final eval: success {final['success_rate']:.0%} on {final['num_episodes']} episodes from the true "
+              f"initial states after {global_step} env steps, {seconds / 60:.1f} min; steps to convergence: "
+              f"{summary['steps_to_convergence']}; run folder {run_dir}", flush=True)
     return summary
 
 

@@ -9,7 +9,20 @@ import numpy as np
 import torch
 
 from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
-from aced_maniskill.vector_envs import VecStep
+from aced_maniskill.runs import TRAIN_EVAL_SEED_OFFSET
+from aced_maniskill.vector_envs import VecStep, evaluate
+
+
+@torch.no_grad()
+def evaluate_in_training(eval_envs, policy, args, summary: dict, writer, global_step: int, seconds: float,
+                         all_normal: bool) -> dict:
+    """An in-training evaluation (seeds disjoint from the final one's), logged and kept in the summary."""
+    result = evaluate(eval_envs, policy, args.eval_episodes, args.eval_seed + TRAIN_EVAL_SEED_OFFSET)
+    result.update(step=global_step, seconds=seconds, all_normal=all_normal)
+    summary["evals"].append(result)
+    for key in ("success_rate", "return_mean", "episode_len"):
+        writer.add_scalar(f"eval/{key}", result[key], global_step)
+    return result
 
 
 class EpisodeTracker:

@@ -26,11 +26,11 @@ from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.runs import (
-    TRAIN_EVAL_SEED_OFFSET, StopRequest, converged_at, finish_summary, load_checkpoint, make_run_dir, resume_args,
-    rng_state, save_checkpoint, set_rng_state, write_json,
+    StopRequest, converged_at, end_run, load_checkpoint, make_run_dir, resume_args, rng_state, save_checkpoint,
+    set_rng_state, write_json,
 )
 from aced_maniskill.config import check_args, curriculum_workers, load_run_demos, task_defaults
-from aced_maniskill.training import EpisodeTracker
+from aced_maniskill.training import EpisodeTracker, evaluate_in_training
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
 
 
@@ -437,11 +437,8 @@ def main(args: Args):
 
             status = f"it {iteration}/{num_iterations} step {global_step} SPS {sps} {tracker.status(period)}"
             if iteration % args.eval_every == 0 or iteration == num_iterations:
-                result = evaluate(eval_envs, policy, args.eval_episodes, args.eval_seed + TRAIN_EVAL_SEED_OFFSET)
-                result.update(step=global_step, seconds=elapsed(), all_normal=tracker.all_normal)
-                summary["evals"].append(result)
-                for key in ("success_rate", "return_mean", "episode_len"):
-                    writer.add_scalar(f"eval/{key}", result[key], global_step)
+                result = evaluate_in_training(eval_envs, policy, args, summary, writer, global_step, elapsed(),
+                                              tracker.all_normal)
                 status += f" | eval success {result['success_rate']:.2f}"
             print(status, flush=True)
             if iteration % args.save_every == 0:
@@ -452,30 +449,17 @@ def main(args: Args):
             if stop.requested:
                 break
 
-        interrupted = stop.requested
-        if interrupted:
+        stage_counts = controller.stage_counts() if controller else {}
+        if stop.requested:
             # Save what the iterations since the last checkpoint learned; the summary says it stopped early.
-            checkpoint(iteration)
-            finish_summary(summary, None, global_step, elapsed(), controller.stage_counts() if controller else {},
-                           interrupted=stop.requested)
-            write_json(run_dir / "summary.json", summary)
-            print(f"stopped by {interrupted} at step {global_step}; continue with --resume {run_dir / 'checkpoint.pt'}",
-                  flush=True)
-            envs.close()
-            eval_envs.close()
-            writer.close()
-            return summary
-
-    final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
-    writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
-    finish_summary(summary, final, global_step, elapsed(), controller.stage_counts() if controller else {})
-    if args.eval_stages:
-        summary["final_eval_from_stages"] = eval_from_stages()
-    checkpoint(iteration)
-    write_json(run_dir / "summary.json", summary)
-    print(f"final eval: success {final['success_rate']:.0%} on {args.final_eval_episodes} episodes from the true "
-          f"initial states after {global_step} env steps, {elapsed() / 60:.1f} min; "
-          f"steps to convergence: {summary['steps_to_convergence']}; run folder {run_dir}", flush=True)
+            end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts,
+                    interrupted=stop.requested)
+        else:
+            with torch.no_grad():
+                final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+                from_stages = eval_from_stages() if args.eval_stages else None
+            writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
+            end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts, final, from_stages)
     envs.close()
     eval_envs.close()
     writer.close()

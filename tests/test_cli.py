@@ -93,7 +93,6 @@ def test_demo_generation_refuses_to_overwrite_and_records_goal_thresh(tmp_path):
 
 def test_sigint_saves_a_checkpoint_and_an_interrupted_summary(pick_demos, tmp_path):
     import signal
-    import time
 
     cmd = [sys.executable, PPO, "--demo-path", str(pick_demos[0]), "--runs-dir", str(tmp_path), "--run-name", "sig",
            "--num-envs", "2", "--num-steps", "32", "--bc-epochs", "1", "--total-timesteps", "1000000",

@@ -412,7 +412,10 @@ def test_stop_on_convergence_ends_at_the_second_good_evaluation(pick_demos, tmp_
     def perfect(envs, policy, num_episodes, seed):
         return dict(success_rate=1.0, return_mean=1.0, episode_len=10.0, num_episodes=num_episodes)
 
+    import aced_maniskill.training as training
+
     monkeypatch.setattr(ppo_aced, "evaluate", perfect)
+    monkeypatch.setattr(training, "evaluate", perfect)
     args = ppo_aced.Args(demo_path=str(pick_demos[0]), runs_dir=str(tmp_path), run_name="conv", aced=False,
                          num_envs=2, num_steps=16, bc_epochs=1, eval_every=1, total_timesteps=320,
                          num_eval_envs=1, stop_on_convergence=True)
