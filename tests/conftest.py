@@ -21,6 +21,21 @@ def make_env(env_id, **kwargs):
     return gym.make(env_id, **kwargs)
 
 
+def leaves(tree, prefix=""):
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            yield from leaves(v, f"{prefix}/{k}")
+    else:
+        yield prefix, tree
+
+
+def assert_state_equal(env_state, demo_state, atol=1e-5):
+    a, b = dict(leaves(env_state)), dict(leaves(demo_state))
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k].float(), b[k].float(), atol=atol, rtol=0, msg=k)
+
+
 def run_script(*args, timeout=600):
     proc = subprocess.run(
         [sys.executable, *map(str, args)], cwd=ROOT, capture_output=True, text=True, timeout=timeout

@@ -10,26 +10,11 @@ import torch
 
 from aced_maniskill.demos import load_demos
 from aced_maniskill.reset_hook import DemoResetMixin, demo_reset_spec
-from conftest import run_script
+from conftest import assert_state_equal, run_script
 
 C_MAX = 4
 MANISKILL_TASKS = ["PickCube-v1", "StackCube-v1"]
 KWARGS = dict(obs_mode="state", control_mode="pd_ee_delta_pos", reward_mode="sparse")
-
-
-def leaves(tree, prefix=""):
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            yield from leaves(v, f"{prefix}/{k}")
-    else:
-        yield prefix, tree
-
-
-def assert_state_equal(env_state, demo_state, atol=1e-5):
-    a, b = dict(leaves(env_state)), dict(leaves(demo_state))
-    assert a.keys() == b.keys()
-    for k in a:
-        torch.testing.assert_close(a[k].float(), b[k].float(), atol=atol, rtol=0, msg=k)
 
 
 @pytest.mark.parametrize("env_id", MANISKILL_TASKS)

@@ -7,24 +7,9 @@ from scipy import stats
 import aced_maniskill.reset_hook as reset_hook
 from aced_maniskill.demos import DemoError, load_demos
 from aced_maniskill.vector_envs import CpuEnvFactory, env_kwargs
-from conftest import cuda, make_env
+from conftest import assert_state_equal, cuda, leaves, make_env
 
 C_MAX = 5
-
-
-def leaves(tree, prefix=""):
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            yield from leaves(v, f"{prefix}/{k}")
-    else:
-        yield prefix, tree
-
-
-def assert_state_equal(env_state, demo_state, atol=1e-5):
-    a, b = dict(leaves(env_state)), dict(leaves(demo_state))
-    assert a.keys() == b.keys()
-    for k in a:
-        torch.testing.assert_close(a[k].float(), b[k].float(), atol=atol, rtol=0, msg=k)
 
 
 def section_of(index, num_states, c_max=C_MAX):
