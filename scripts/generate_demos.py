@@ -10,17 +10,16 @@ so the output depends on --seed only, whatever the backend, batch size or worker
 from dataclasses import dataclass
 from typing import Literal, Optional
 
-import gymnasium as gym
-
 from aced_maniskill.demo_generation import default_demo_path, generate_demos
 from aced_maniskill.demos import trajectory_paths
 from aced_maniskill.errors import UsageError, run_cli
+from aced_maniskill.expert import PLANS
 
 
 @dataclass
 class Args:
     env_id: str = "PickCubeBinary-v1"
-    """task to generate demos for (PickCubeBinary-v1 or StackCubeBinary-v1)"""
+    """task to generate demos for (PickCubeBinary-v1, StackCubeBinary-v1, or ManiSkill's PickCube-v1, StackCube-v1)"""
     num_demos: int = 100
     """number of demos to save (successful ones unless --keep-failures)"""
     seed: int = 0
@@ -46,8 +45,8 @@ class Args:
 
 
 def main(args: Args):
-    if args.env_id not in gym.registry:
-        raise UsageError(f"unknown env id {args.env_id}: use PickCubeBinary-v1 or StackCubeBinary-v1")
+    if args.env_id not in PLANS:
+        raise UsageError(f"the straight-line expert has no plan for {args.env_id}: use one of {', '.join(PLANS)}")
     for name in ("num_demos", "num_envs", "chunk_size"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")

@@ -1,5 +1,5 @@
 """Plot a run's learning curves from its TensorBoard logs: evaluation success from the true
-initial states, and the fraction of envs in each curriculum stage, against env steps.
+initial states, and the fraction of curriculum workers in each stage, against env steps.
 
     python scripts/plot_curves.py runs/<run-name> --out docs/<name>.png
 """
@@ -57,7 +57,9 @@ def main(args: Args):
     ax1.legend(loc="upper left")  # both curves start low: the top left stays clear
     ax1.grid(alpha=0.3)
 
-    curves = {s: scalars(acc, f"curriculum/envs_in_stage_{s}") for s in range(c_max + 1)}
+    # Curriculum workers per stage (runs from before W workers logged envs per stage).
+    tag = "workers" if "curriculum/workers_in_stage_1" in acc.Tags()["scalars"] else "envs"
+    curves = {s: scalars(acc, f"curriculum/{tag}_in_stage_{s}") for s in range(c_max + 1)}
     x = curves[1][0]
     if x:
         total = [sum(curves[s][1][i] for s in curves) for i in range(len(x))]
@@ -65,7 +67,7 @@ def main(args: Args):
         ax2.stackplot(x, *[[v / t for v, t in zip(curves[s][1], total)] for s in order],
                       labels=[f"stage {s}" if s else "normal" for s in order], alpha=0.8)
         ax2.legend(loc="upper left", fontsize=8, ncol=3)
-    ax2.set_ylabel("fraction of envs")
+    ax2.set_ylabel(f"fraction of {tag}")
     ax2.set_xlabel("env steps")
     ax2.set_ylim(0, 1)
     fig.suptitle(args.title or run_dir.name)

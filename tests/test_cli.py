@@ -36,7 +36,7 @@ def fails(*args):
     (PPO, ["--resume", "nowhere/checkpoint.pt"], "checkpoint nowhere/checkpoint.pt does not exist"),
     (SAC, ["--demo-ratio", 1.5], "--demo-ratio must lie in [0, 1)"),
     (SAC, ["--utd", 0], "--utd must be positive"),
-    (GEN, ["--env-id", "NoSuchTask-v1"], "unknown env id NoSuchTask-v1"),
+    (GEN, ["--env-id", "NoSuchTask-v1"], "no plan for NoSuchTask-v1"),
     (GEN, ["--num-demos", 0], "--num-demos must be at least 1, got 0"),
 ])
 def test_bad_values_are_refused_before_any_work(script, args, message, tmp_path):
