@@ -129,6 +129,13 @@ class CpuVectorEnv(_StageCache):
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.envs.call("load_curriculum_demos", path, num_demos, c_max)
 
+    def task_attr(self, name: str, default=None):
+        """An attribute of the task in the first worker (e.g. goal_thresh), or `default`."""
+        try:
+            return self.envs.get_attr(name)[0]
+        except AttributeError:
+            return default
+
     def _push_stages(self, stages: np.ndarray) -> None:
         self.envs.set_attr("curriculum_stages", [int(s) for s in stages])
 
@@ -195,6 +202,9 @@ class GpuVectorEnv(_StageCache):
 
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.base.load_curriculum_demos(path, num_demos, c_max)
+
+    def task_attr(self, name: str, default=None):
+        return getattr(self.base, name, default)
 
     def _push_stages(self, stages: np.ndarray) -> None:
         self.base.set_curriculum_stages(torch.as_tensor(stages, device=self.device))

@@ -291,6 +291,7 @@ def main(args: Args):
                                       num_workers=args.curriculum_workers) if args.aced else None
     summary = dict(args=asdict(args), algo="ppo", demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
+                   goal_thresh=eval_envs.task_attr("goal_thresh"),
                    evals=[], bc=None)
     global_step, start_iteration, elapsed_before = 0, 1, 0.0
 

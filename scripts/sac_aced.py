@@ -351,6 +351,7 @@ def main(args: Args):
     demo_rb = ReplayBuffer.from_transitions(demos.transitions(), device) if args.demo_replay else None
     summary = dict(args=asdict(args), algo=args.algo, demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
+                   goal_thresh=eval_envs.task_attr("goal_thresh"),
                    demo_transitions=len(demo_rb) if demo_rb else 0, evals=[], bc=None)
     global_step, start_iteration, elapsed_before, num_updates = 0, 1, 0.0, 0
 

@@ -80,6 +80,15 @@ def test_a_fresh_run_never_overwrites_a_run_folder(pick_demos, tmp_path):
     assert before == ((tmp_path / "r" / "summary.json").read_bytes(), (tmp_path / "r" / "checkpoint.pt").read_bytes())
 
 
+def test_goal_thresh_reaches_the_task_and_the_summary(pick_demos, tmp_path):
+    run_script(PPO, "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "g", "--total-timesteps", 0,
+               "--bc-epochs", 1, "--final-eval-episodes", 1, "--num-eval-envs", 1, "--goal-thresh", 0.05)
+    run_script(PPO, "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "d", "--total-timesteps", 0,
+               "--bc-epochs", 1, "--final-eval-episodes", 1, "--num-eval-envs", 1)
+    assert json.loads((tmp_path / "g" / "summary.json").read_text())["goal_thresh"] == 0.05
+    assert json.loads((tmp_path / "d" / "summary.json").read_text())["goal_thresh"] == 0.025
+
+
 def test_demo_generation_refuses_to_overwrite_and_records_goal_thresh(tmp_path):
     out = tmp_path / "d.h5"
     run_script(GEN, "--num-demos", 1, "--num-workers", 1, "--out", out, "--goal-thresh", 0.05)
