@@ -476,7 +476,7 @@ def main(args: Args):
                                   + torch.randn((args.num_envs, action_dim), device=device) * args.exploration_noise).clamp(-1, 1)
                 envs.step_async(action)
                 # Gradient updates run while the CPU env workers step (they use the transitions so far).
-                if global_step >= args.learning_starts and len(rb):
+                if global_step >= args.learning_starts and len(rb) >= args.batch_size:
                     update_credit += args.utd * args.num_envs
                     t0 = time.time()
                     while update_credit >= 1:
