@@ -147,8 +147,9 @@ def load_demos(
     if control_mode is not None and recorded_control != control_mode:
         raise DemoError(
             f"{h5_path} was recorded with control mode {recorded_control!r}, not {control_mode!r}: "
-            f"regenerate the demos with that control mode or convert them with "
-            f"mani_skill.trajectory.replay_trajectory --target-control-mode {control_mode}"
+            f"convert them with 'python -m mani_skill.trajectory.replay_trajectory --traj-path {h5_path} "
+            f"-c {control_mode} -o state --save-traj' (from pd_joint_pos or pd_joint_delta_pos demos) or record "
+            f"demos in {control_mode}"
         )
     recorded_obs = env_kwargs.get("obs_mode", "state")
     if obs_mode is not None and load_obs and recorded_obs != obs_mode:

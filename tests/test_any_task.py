@@ -90,3 +90,51 @@ def test_ppo_trains_on_maniskill_pick_cube(maniskill_demos, tmp_path):
     summary = json.loads((tmp_path / "ms" / "summary.json").read_text())
     assert summary["args"]["env_id"] == "PickCube-v1" and summary["total_env_steps"] == 256
     assert "1" in summary["episodes_per_stage"]
+
+
+def joint_position_demos(src, out_dir):
+    """ManiSkill-style pd_joint_pos demos of PickCube-v1 (as its motion-planning demos are stored):
+    our pd_ee_delta_pos demos followed again through their joint states, held until the arm settles."""
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    demos = load_demos(src)
+    meta = json.loads(src.with_suffix(".json").read_text())
+    env = RecordEpisode(gym.make("PickCube-v1", obs_mode="state", control_mode="pd_joint_pos", reward_mode="sparse"),
+                        str(out_dir), trajectory_name="joint", save_video=False, save_on_reset=False)
+    panda = demos.states["articulations"]["panda"]  # root pose (7), root velocity (6), qpos (9), qvel (9)
+    successes = []
+    for d in range(demos.num_demos):
+        env.reset(seed=meta["episodes"][d]["episode_seed"])
+        s, n = int(demos.offsets[d]), int(demos.num_states[d])
+        for t in list(range(n - 1)) + [n - 2] * 15:
+            action = torch.cat([panda[s + t + 1, 13:20], demos.actions[s - d + t, 3:4]])[None]
+            _, _, terminated, truncated, info = env.step(action)
+            if terminated.any() or truncated.any():
+                break
+        successes.append(bool(info["success"]))
+        env.flush_trajectory()
+    env.close()
+    return out_dir / "joint.h5", successes
+
+
+def test_control_mode_conversion_round_trip_drives_the_hook(maniskill_demos, tmp_path):
+    joint, successes = joint_position_demos(maniskill_demos["PickCube-v1"], tmp_path)
+    assert all(successes)
+    with pytest.raises(Exception, match="-c pd_ee_delta_pos -o state --save-traj"):
+        load_demos(joint, control_mode="pd_ee_delta_pos")
+    run_script("-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", joint, "-c", "pd_ee_delta_pos",
+               "-o", "state", "--save-traj")
+    converted = tmp_path / "joint.state.pd_ee_delta_pos.physx_cpu.h5"
+    demos = load_demos(converted, env_id="PickCube-v1", control_mode="pd_ee_delta_pos", obs_mode="state")
+    assert demos.num_demos == len(successes) and demos.obs is not None
+    env = gym.make(demo_reset_spec("PickCube-v1"), **KWARGS)
+    base = env.unwrapped
+    env.reset(seed=0)
+    base.load_curriculum_demos(str(converted), c_max=C_MAX)
+    base.set_curriculum_stages(2)
+    obs, info = env.reset(seed=5)
+    flat = demos.flat_index(*base.last_demo_starts[1:])
+    assert_state_equal(base.get_state_dict(), demos.states_at(flat))
+    torch.testing.assert_close(obs, demos.obs[flat], atol=0, rtol=0)
+    assert int(info["curriculum_stage"]) == 2
+    env.close()
