@@ -279,11 +279,11 @@ def critic_target(rewards, terminated, next_q, gamma: float, next_log_prob=None,
 
 
 def main(args: Args):
-    check_args(args)
     ckpt = None
     if args.resume:
         ckpt = load_checkpoint(args.resume, args.env_id)
         args = resume_args(args, ckpt["args"], Args())
+    check_args(args)
     args = resolve_defaults(args)
     if args.evaluate and not args.checkpoint:
         raise UsageError("--evaluate needs --checkpoint FILE (a run folder's checkpoint.pt)")
