@@ -2,8 +2,10 @@
 
 Attempts are identified by their episode seed. Every attempt is recorded (through
 ManiSkill's `RecordEpisode`) into part files, then `select_demos` copies the first N
-successful ones, in seed order, into the output file. So the demos depend on `--seed`
-only, not on the backend's batch size or the number of worker processes.
+successful ones, in seed order, into the output file. Each attempt's start depends on its
+seed only; its physics after the first contact may also depend on the attempts recorded before
+it in the same env (PhysX solver state), so the json records the chunk size (CPU) or batch size
+(GPU) beside the seed. Worker count does not matter: every chunk gets a fresh env.
 """
 
 import math

@@ -3,8 +3,11 @@
     python scripts/generate_demos.py --env-id PickCubeBinary-v1 --num-demos 100 --seed 0 \
         --out demos/PickCubeBinary-v1/expert_100.h5
 
-Attempt k uses episode seed `seed + k`; the first `num-demos` successes in seed order are kept,
-so the output depends on --seed only, whatever the backend, batch size or worker count.
+Attempt k uses episode seed `seed + k`; the first `num-demos` successes in seed order are kept.
+Every attempt starts from the state its seed gives, whatever the backend, batch size or worker
+count; the physics after the first contact can also depend on --chunk-size (CPU) or --num-envs
+(GPU), since PhysX carries solver state across an env's resets: the json's "generation" says
+what a file was made with, and the same values give identical files.
 """
 
 from dataclasses import dataclass
