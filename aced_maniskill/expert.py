@@ -109,9 +109,34 @@ def maniskill_stack_cube_plan() -> list[Waypoint]:
     return pick_and_place(lambda env: env.cubeA.pose.p, on_b, release=True)
 
 
-# Our tasks, and ManiSkill's own PickCube-v1 / StackCube-v1 (demos for the generic-task path).
+PUSH_STANDOFF = 0.015  # tcp behind the cube's back face while pushing
+
+
+def maniskill_push_cube_plan() -> list[Waypoint]:
+    """ManiSkill's PushCube-v1: the goal lies in +x of the (unrotated) cube; push it there, gripper closed."""
+    def behind(pos_fn, dz=0.0):
+        def target(env):
+            out = pos_fn(env).clone()
+            out[:, 0] -= _half_size(env) + PUSH_STANDOFF
+            out[:, 2] = _half_size(env) + dz
+            return out
+
+        return target
+
+    def cube(env):
+        return env.obj.pose.p
+
+    return [
+        Waypoint("above_behind", behind(cube, APPROACH_HEIGHT), GRIPPER_CLOSED),
+        Waypoint("behind", behind(cube), GRIPPER_CLOSED, tol=0.005),
+        Waypoint("push", behind(lambda env: env.goal_region.pose.p), GRIPPER_CLOSED, tol=0.005),
+    ]
+
+
+# Our tasks, and ManiSkill's own PickCube-v1 / StackCube-v1 / PushCube-v1 (demos for the generic-task path).
 PLANS = {"PickCubeBinary-v1": pick_cube_plan, "StackCubeBinary-v1": stack_cube_plan,
-         "PickCube-v1": pick_cube_plan, "StackCube-v1": maniskill_stack_cube_plan}
+         "PickCube-v1": pick_cube_plan, "StackCube-v1": maniskill_stack_cube_plan,
+         "PushCube-v1": maniskill_push_cube_plan}
 
 
 class StraightLineExpert:

@@ -22,7 +22,7 @@ from aced_maniskill.expert import PLANS
 @dataclass
 class Args:
     env_id: str = "PickCubeBinary-v1"
-    """task to generate demos for (PickCubeBinary-v1, StackCubeBinary-v1, or ManiSkill's PickCube-v1, StackCube-v1)"""
+    """task to generate demos for (PickCubeBinary-v1, StackCubeBinary-v1, or ManiSkill's PickCube-v1, StackCube-v1, PushCube-v1)"""
     num_demos: int = 100
     """number of demos to save (successful ones unless --keep-failures)"""
     seed: int = 0

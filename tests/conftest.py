@@ -68,9 +68,10 @@ def stack_demos(demo_dir):
 
 @pytest.fixture(scope="session")
 def maniskill_demos(demo_dir):
-    """Demos of ManiSkill's own PickCube-v1 and StackCube-v1, recorded by our expert (pd_ee_delta_pos)."""
+    """Demos of ManiSkill's own PickCube-v1, StackCube-v1 and PushCube-v1, recorded by our expert
+    (pd_ee_delta_pos)."""
     out = {}
-    for env_id in ("PickCube-v1", "StackCube-v1"):
+    for env_id in ("PickCube-v1", "StackCube-v1", "PushCube-v1"):
         path = demo_dir / f"{env_id}.h5"
         run_script("scripts/generate_demos.py", "--env-id", env_id, "--num-demos", 4, "--seed", 400,
                    "--num-workers", 2, "--chunk-size", 2, "--out", path)

@@ -13,7 +13,7 @@ from aced_maniskill.reset_hook import DemoResetMixin, demo_reset_spec
 from conftest import assert_state_equal, run_script
 
 C_MAX = 4
-MANISKILL_TASKS = ["PickCube-v1", "StackCube-v1"]
+MANISKILL_TASKS = ["PickCube-v1", "StackCube-v1", "PushCube-v1"]
 KWARGS = dict(obs_mode="state", control_mode="pd_ee_delta_pos", reward_mode="sparse")
 
 
