@@ -134,6 +134,9 @@ def end_run(run_dir: Path, summary: dict, save: Callable[[], None], global_step:
         print(f"final eval: success {final['success_rate']:.0%} on {final['num_episodes']} episodes from the true "
               f"initial states after {global_step} env steps, {seconds / 60:.1f} min; steps to convergence: "
               f"{summary['steps_to_convergence']}; run folder {run_dir}", flush=True)
+        if final.get("ever_true"):
+            print("episodes in which each task term held at some step: "
+                  + ", ".join(f"{key} {rate:.0%}" for key, rate in final["ever_true"].items()), flush=True)
     return summary
 
 

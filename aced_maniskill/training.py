@@ -22,6 +22,8 @@ def evaluate_in_training(eval_envs, policy, args, summary: dict, writer, global_
     summary["evals"].append(result)
     for key in ("success_rate", "return_mean", "episode_len"):
         writer.add_scalar(f"eval/{key}", result[key], global_step)
+    for key, rate in result.get("ever_true", {}).items():
+        writer.add_scalar(f"eval/ever_{key}", rate, global_step)
     return result
 
 

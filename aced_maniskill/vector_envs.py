@@ -6,7 +6,7 @@ is ManiSkill's behaviour) and return the true final observation, so a learner ca
 time-limit truncations and never bootstrap terminations, whatever the backend.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional, Sequence, Union
 
 import gymnasium as gym
@@ -26,6 +26,21 @@ class VecStep:
     final_obs: torch.Tensor  # [N, D] true next observation (== obs where not done)
     episode_stage: torch.Tensor  # [N] stage the finishing episode started in (where done)
     success: torch.Tensor  # [N] bool: success on this step
+    # [N] bool per other boolean term of the task's evaluation on this step (e.g. is_grasped,
+    # is_obj_placed, is_robot_static): what a success needs, to see which part a policy misses.
+    terms: dict = field(default_factory=dict)
+
+
+def task_terms(info: dict, num_envs: int) -> dict:
+    """The boolean per-env terms of a step's info, success and gymnasium's `_` masks left out."""
+    terms = {}
+    for key, value in info.items():
+        if key.startswith("_") or key == "success":
+            continue
+        value = value.cpu() if isinstance(value, torch.Tensor) else np.asarray(value)
+        if value.dtype in (torch.bool, np.bool_) and tuple(value.shape) == (num_envs,):
+            terms[key] = torch.as_tensor(value)
+    return terms
 
 
 def env_kwargs(control_mode: str, reward_mode: str = "sparse", goal_thresh: Optional[float] = None) -> dict:
@@ -114,6 +129,7 @@ class CpuVectorEnv(_StageCache):
         final_obs = obs.clone()
         stage = torch.full((self.num_envs,), NORMAL_STAGE, dtype=torch.long)
         success = torch.from_numpy(np.asarray(info.get("success", np.zeros(self.num_envs, bool)), dtype=bool))
+        terms = task_terms(info, self.num_envs)
         if "final_obs" in info:
             done = info["_final_obs"]
             for i in np.flatnonzero(done):
@@ -121,10 +137,14 @@ class CpuVectorEnv(_StageCache):
             final_info = info["final_info"]
             stage[done] = torch.from_numpy(final_info["curriculum_stage"][done].astype(np.int64))
             success[done] = torch.from_numpy(final_info["success"][done].astype(bool))
+            # A finished env's info is its reset's: its step's terms are in final_info.
+            done_mask = torch.from_numpy(np.asarray(done, dtype=bool))
+            terms = {key: torch.where(done_mask, value, terms.get(key, torch.zeros_like(value)))
+                     for key, value in task_terms(final_info, self.num_envs).items()}
         elif "curriculum_stage" in info:
             stage = torch.from_numpy(info["curriculum_stage"].astype(np.int64))
         return VecStep(obs, torch.from_numpy(reward).float(), torch.from_numpy(terminated),
-                       torch.from_numpy(truncated), final_obs, stage, success)
+                       torch.from_numpy(truncated), final_obs, stage, success, terms)
 
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.envs.call("load_curriculum_demos", path, num_demos, c_max)
@@ -193,12 +213,13 @@ class GpuVectorEnv(_StageCache):
     def step(self, actions: torch.Tensor) -> VecStep:
         obs, reward, terminated, truncated, info = self.envs.step(actions)
         if "final_observation" in info:
-            final_obs, final_info = info["final_observation"], info["final_info"]
-            stage, success = final_info["curriculum_stage"], final_info["success"]
+            # ManiSkillVectorEnv's final_info is every env's step info, taken before the reset.
+            final_obs, step_info = info["final_observation"], info["final_info"]
         else:
-            final_obs, stage, success = obs, info["curriculum_stage"], info["success"]
+            final_obs, step_info = obs, info
         return VecStep(obs.float(), reward.float(), terminated.bool(), truncated.bool(), final_obs.float(),
-                       stage.long(), success.bool())
+                       step_info["curriculum_stage"].long(), step_info["success"].bool(),
+                       task_terms(step_info, self.num_envs))
 
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.base.load_curriculum_demos(path, num_demos, c_max)
@@ -232,7 +253,7 @@ def make_vector_env(sim_backend: str, env_id: str, num_envs: int, seed: int, kwa
 def evaluate(envs, policy, num_episodes: int, seed: int) -> dict:
     """Run `num_episodes` episodes, episode k reset with seed `seed + k`, acting with `policy(obs) -> actions`.
     From the task's own initial states when the envs carry no demos, else from their curriculum stages."""
-    successes, returns, lengths = [], [], []
+    successes, returns, lengths, ever = [], [], [], {}
     for start in range(0, num_episodes, envs.num_envs):
         seeds = [seed + start + i for i in range(envs.num_envs)]
         count = min(envs.num_envs, num_episodes - start)
@@ -241,19 +262,27 @@ def evaluate(envs, policy, num_episodes: int, seed: int) -> dict:
         ret = torch.zeros(envs.num_envs)
         length = torch.zeros(envs.num_envs, dtype=torch.long)
         success = torch.zeros(envs.num_envs, dtype=torch.bool)
+        terms_ever = {}
         while not done[:count].all():
             step = envs.step(policy(obs))
             active = ~done
             ret += step.reward.cpu() * active
             length += active.long()
             success |= step.success.cpu() & active
+            for key, value in step.terms.items():
+                terms_ever[key] = terms_ever.get(key, torch.zeros_like(active)) | (value.cpu() & active)
             done |= (step.terminated | step.truncated).cpu()
             obs = step.obs
         successes += success[:count].tolist()
         returns += ret[:count].tolist()
         lengths += length[:count].tolist()
+        for key, value in terms_ever.items():
+            ever.setdefault(key, []).extend(value[:count].tolist())
+    # ever_true: the fraction of episodes in which each boolean term of the task's evaluation held
+    # at some step (a policy that places the cube but never holds still shows here).
     return dict(success_rate=float(np.mean(successes)), return_mean=float(np.mean(returns)),
-                episode_len=float(np.mean(lengths)), num_episodes=num_episodes)
+                episode_len=float(np.mean(lengths)), num_episodes=num_episodes,
+                ever_true={key: float(np.mean(value)) for key, value in sorted(ever.items())})
 
 
 def evaluate_from_stages(envs, policy, demo_path: str, num_demos: Optional[int], c_max: int,

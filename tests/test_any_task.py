@@ -90,6 +90,8 @@ def test_ppo_trains_on_maniskill_pick_cube(maniskill_demos, tmp_path):
     summary = json.loads((tmp_path / "ms" / "summary.json").read_text())
     assert summary["args"]["env_id"] == "PickCube-v1" and summary["total_env_steps"] == 256
     assert "1" in summary["episodes_per_stage"]
+    # ManiSkill's PickCube-v1 success also needs the robot static: the report names that term.
+    assert {"is_obj_placed", "is_robot_static", "is_grasped"} <= summary["final_eval"]["ever_true"].keys()
 
 
 def joint_position_demos(src, out_dir):

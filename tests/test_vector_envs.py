@@ -1,0 +1,65 @@
+import pytest
+import torch
+
+from aced_maniskill.vector_envs import env_kwargs, evaluate, make_vector_env
+from conftest import cuda
+
+C_MAX = 5
+
+
+def carry_to_goal(obs):
+    """Closed gripper, end effector moved along the cube-to-goal vector (the observation's last 3
+    columns on PickCubeBinary-v1): from the last curriculum stage, where the cube is held, this places it."""
+    action = torch.zeros(obs.shape[0], 4, device=obs.device)
+    action[:, :3] = (obs[:, -3:] * 20).clamp(-1, 1)
+    action[:, 3] = -1
+    return action
+
+
+def open_and_still(obs):
+    action = torch.zeros(obs.shape[0], 4, device=obs.device)
+    action[:, 3] = 1
+    return action
+
+
+@pytest.mark.parametrize("backend", ["cpu", pytest.param("gpu", marks=cuda)])
+def test_evaluation_reports_which_task_terms_held(backend, pick_demos):
+    envs = make_vector_env(backend, "PickCubeBinary-v1", 2, 0, env_kwargs("pd_ee_delta_pos"), autoreset=False)
+    try:
+        envs.load_curriculum_demos(str(pick_demos[0]), None, C_MAX)
+        envs.set_stages([1, 1])
+        held = evaluate(envs, carry_to_goal, 6, seed=10)
+        assert held["success_rate"] > 0
+        # This task's success is the placement itself, reached on the terminating step only.
+        assert held["ever_true"]["is_obj_placed"] == held["success_rate"]
+        assert held["ever_true"]["is_grasped"] == 1.0
+        envs.disable_curriculum()
+        idle = evaluate(envs, open_and_still, 4, seed=10)
+        assert idle["success_rate"] == 0
+        assert idle["ever_true"]["is_grasped"] == 0 and idle["ever_true"]["is_obj_placed"] == 0
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("backend", ["cpu", pytest.param("gpu", marks=cuda)])
+def test_autoreset_step_carries_the_finished_episodes_terms(backend, pick_demos):
+    """Where an episode ends, the step's info is the next episode's reset: its terms must come
+    from the final step."""
+    envs = make_vector_env(backend, "PickCubeBinary-v1", 2, 0, env_kwargs("pd_ee_delta_pos"), autoreset=True)
+    try:
+        envs.load_curriculum_demos(str(pick_demos[0]), None, C_MAX)
+        envs.set_stages([1, 1])
+        obs = envs.reset(seed=3)
+        for _ in range(50):
+            step = envs.step(carry_to_goal(obs))
+            obs = step.obs
+            if step.success.any():
+                break
+        done = step.success.cpu()
+        assert done.any(), "no success within 50 steps from the last stage"
+        assert step.terms["is_obj_placed"][done].all()
+        # The reset observation of a finished env is no longer at the goal.
+        assert (step.obs[done][:, -3:].norm(dim=1) > 0.025).all()
+        assert torch.equal(step.terms["is_obj_placed"], step.success.cpu())
+    finally:
+        envs.close()
