@@ -103,6 +103,17 @@ def converged_at(evals: list[dict]) -> Optional[dict]:
     return None
 
 
+def note_resume(summary: dict, checkpoint: str, global_step: int, **extra) -> None:
+    """Record a resume in the summary. When the checkpoint ends a finished leg, that leg's final
+    evaluation moves into the record, so the next leg's final does not erase it."""
+    entry = dict(checkpoint=checkpoint, step=global_step, **extra)
+    if summary.get("final_eval") and summary.get("total_env_steps") == global_step:
+        entry["final_eval"] = summary["final_eval"]
+        if summary.get("final_eval_from_stages"):
+            entry["final_eval_from_stages"] = summary["final_eval_from_stages"]
+    summary.setdefault("resumed_from", []).append(entry)
+
+
 def finish_summary(summary: dict, final: dict, global_step: int, seconds: float, stage_counts: dict,
                    interrupted: Optional[str] = None) -> dict:
     """The summary's end-of-run fields; `interrupted` names the signal that stopped the run early."""

@@ -50,6 +50,10 @@ def main(args: Args):
     if summary.get("final_eval"):
         ax1.plot([summary["total_env_steps"]], [summary["final_eval"]["success_rate"]], "r*", ms=12,
                  label=f"final eval ({summary['final_eval']['num_episodes']} episodes)")
+    earlier = [r for r in summary.get("resumed_from", []) if r.get("final_eval")]
+    if earlier:
+        ax1.plot([r["step"] for r in earlier], [r["final_eval"]["success_rate"] for r in earlier], "r*", ms=12,
+                 mfc="none", label="final eval of an earlier leg (resumed there)")
     if summary.get("steps_to_convergence"):
         ax1.axvline(summary["steps_to_convergence"], c="green", ls=":", label="convergence")
     ax1.set_ylabel("success rate")

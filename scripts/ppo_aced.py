@@ -26,8 +26,8 @@ from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.runs import (
-    StopRequest, converged_at, end_run, load_checkpoint, make_run_dir, resume_args, rng_state, save_checkpoint,
-    set_rng_state, write_json,
+    StopRequest, converged_at, end_run, load_checkpoint, make_run_dir, note_resume, resume_args, rng_state,
+    save_checkpoint, set_rng_state, write_json,
 )
 from aced_maniskill.config import check_args, curriculum_workers, load_run_demos, task_defaults
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
@@ -327,7 +327,7 @@ def main(args: Args):
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
-        summary.setdefault("resumed_from", []).append(dict(checkpoint=args.resume, step=global_step))
+        note_resume(summary, args.resume, global_step)
         set_rng_state(ckpt["rng"], envs)
         # New episodes from the restored env RNG streams, not the first reset's seeds again.
         next_obs = tracker.reset(seed=None).to(device)

@@ -28,8 +28,8 @@ from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.replay import ReplayBuffer, sample_mixed
 from aced_maniskill.runs import (
-    StopRequest, converged_at, end_run, load_checkpoint, make_run_dir, resume_args, rng_state, save_checkpoint,
-    set_rng_state, write_json,
+    StopRequest, converged_at, end_run, load_checkpoint, make_run_dir, note_resume, resume_args, rng_state,
+    save_checkpoint, set_rng_state, write_json,
 )
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
@@ -395,8 +395,7 @@ def main(args: Args):
         num_updates = ckpt["num_updates"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
-        summary.setdefault("resumed_from", []).append(dict(checkpoint=args.resume, step=global_step,
-                                                           buffer_restored=ckpt.get("buffer") is not None))
+        note_resume(summary, args.resume, global_step, buffer_restored=ckpt.get("buffer") is not None)
         set_rng_state(ckpt["rng"], envs)
         obs = tracker.reset(seed=None).to(device)
         print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}, "

@@ -140,3 +140,8 @@ def test_resume_continues_at_the_same_step_stages_and_buffer(pick_demos, tmp_pat
     log_first = first["controller"]["switch_log"]
     assert second["controller"]["switch_log"][: len(log_first)] == log_first
     assert second["num_updates"] == first["num_updates"] + 256
+    # The first leg's final evaluation survives in the record of the resume.
+    first_summary = first["summary"]
+    summary = json.loads((tmp_path / "second" / "summary.json").read_text())
+    assert summary["resumed_from"][0]["final_eval"] == first_summary["final_eval"]
+    assert summary["total_env_steps"] == 1536 and summary["final_eval"]["num_episodes"] == first_summary["final_eval"]["num_episodes"]
