@@ -32,12 +32,13 @@ class VecStep:
 
 
 def task_terms(info: dict, num_envs: int) -> dict:
-    """The boolean per-env terms of a step's info, success and gymnasium's `_` masks left out."""
+    """The boolean per-env terms of a step's info, success and gymnasium's `_` masks left out.
+    GPU tensors stay on the GPU: this runs on every training step, and only evaluation reads them."""
     terms = {}
     for key, value in info.items():
         if key.startswith("_") or key == "success":
             continue
-        value = value.cpu() if isinstance(value, torch.Tensor) else np.asarray(value)
+        value = value if isinstance(value, torch.Tensor) else np.asarray(value)
         if value.dtype in (torch.bool, np.bool_) and tuple(value.shape) == (num_envs,):
             terms[key] = torch.as_tensor(value)
     return terms
