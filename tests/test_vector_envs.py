@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from aced_maniskill.vector_envs import env_kwargs, evaluate, make_vector_env
+from aced_maniskill.vector_envs import VecStep, env_kwargs, evaluate, make_vector_env
 from conftest import cuda
 
 C_MAX = 5
@@ -63,3 +63,35 @@ def test_autoreset_step_carries_the_finished_episodes_terms(backend, pick_demos)
         assert torch.equal(step.terms["is_obj_placed"], step.success.cpu())
     finally:
         envs.close()
+
+
+class ScriptedEnvs:
+    """Two envs on fixed scripts: env 0's first episode ends at step 1 with nothing achieved, then,
+    stepped on while env 1 finishes at step 4, it succeeds with the cube grasped at every step."""
+    num_envs = 2
+
+    def __init__(self):
+        self.t = 0
+
+    def reset(self, seed):
+        self.t = 0
+        return torch.zeros(2, 1)
+
+    def step(self, actions):
+        self.t += 1
+        first_episode_of_env0 = self.t == 1
+        done = torch.tensor([first_episode_of_env0, self.t == 4])
+        held = torch.tensor([not first_episode_of_env0, False])
+        return VecStep(torch.zeros(2, 1), held.float(), done, torch.zeros(2, dtype=torch.bool),
+                       torch.zeros(2, 1), torch.ones(2, dtype=torch.long), held,
+                       {"is_grasped": held})
+
+
+def test_evaluation_counts_each_env_only_until_its_first_episode_ends():
+    """The envs step on until every episode has ended; what a finished env does afterwards is the
+    next episode's and must not count (success, return, length or a term's ever-true rate)."""
+    result = evaluate(ScriptedEnvs(), lambda obs: torch.zeros(2, 1), 2, seed=0)
+    assert result["success_rate"] == 0
+    assert result["return_mean"] == 0
+    assert result["episode_len"] == (1 + 4) / 2
+    assert result["ever_true"] == {"is_grasped": 0.0}
