@@ -111,7 +111,8 @@ def mean_ci(values: list[float], confidence: float = 0.9) -> tuple[float, float]
 
 
 def aggregate(rows: list[dict]) -> list[dict]:
-    """Per cell: runs, finished runs, converged runs, convergence env steps mean +- 90% CI over the
+    """Per cell: runs, finished, failed (ended without a final summary) and unfinished (queued, running
+    or killed with the sweep) runs, converged runs, convergence env steps mean +- 90% CI over the
     converged seeds, final success mean over finished seeds."""
     cells = {}
     for row in rows:
@@ -122,7 +123,9 @@ def aggregate(rows: list[dict]) -> list[dict]:
         steps = [r["steps_to_convergence"] for r in finished if r["converged"]]
         mean, half = mean_ci(steps)
         success = [r["final_success"] for r in finished]
-        out.append(dict(cell=cell, runs=len(runs), finished=len(finished), failed=len(runs) - len(finished),
+        failed = sum(r["status"] == "failed" for r in runs)
+        out.append(dict(cell=cell, runs=len(runs), finished=len(finished), failed=failed,
+                        unfinished=len(runs) - len(finished) - failed,
                         converged=len(steps), steps_mean=mean, steps_ci90=half,
                         final_success_mean=float(np.mean(success)) if success else math.nan))
     return out

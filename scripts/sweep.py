@@ -68,6 +68,11 @@ def run_trial(cmd: list[str], log_path: str) -> int:
         return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
 
 
+def exit_path(out: Path, run_name: str) -> Path:
+    """Where the sweep writes a run's exit status when it ends: a run without one is queued or running."""
+    return out / "logs" / f"{run_name}.exit"
+
+
 def read_summary(run_dir: Path) -> Optional[dict]:
     path = run_dir / "summary.json"
     return json.loads(path.read_text()) if path.is_file() else None
@@ -79,7 +84,7 @@ def run_sweep(args: RunArgs) -> None:
     grid = load_grid(args.grid)
     out = Path(args.out or Path("sweeps") / grid.name).resolve()
     todo = trials(grid, list(args.seeds), parse_overrides(list(args.set)))
-    out.mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(json.dumps(dict(grid=asdict(grid), seeds=list(args.seeds), set=list(args.set),
                                                     runs=[dict(run_name=t.run_name, cell=t.cell, seed=t.seed,
                                                                settings=t.settings, args=t.args) for t in todo]),
@@ -94,6 +99,7 @@ def run_sweep(args: RunArgs) -> None:
         if summary is not None and not summary.get("interrupted"):
             skipped += 1
             continue
+        exit_path(out, t.run_name).unlink(missing_ok=True)
         cmd = [sys.executable, script, *t.args, "--runs-dir", str(out), "--run-name", t.run_name]
         if (run_dir / "checkpoint.pt").is_file():
             cmd += ["--resume", str(run_dir / "checkpoint.pt")]  # a killed sweep continues where it stopped
@@ -107,6 +113,7 @@ def run_sweep(args: RunArgs) -> None:
         ready, _ = ray.wait(list(pending), num_returns=1)
         t = pending.pop(ready[0])
         rc = ray.get(ready[0])
+        exit_path(out, t.run_name).write_text(f"{rc}\n")
         summary = read_summary(out / t.run_name)
         if rc == 0 and summary is not None:
             done += 1
@@ -134,9 +141,10 @@ def collect(out: Path) -> list[dict]:
     for run in runs:
         summary = read_summary(out / run["run_name"])
         finished = summary is not None and not summary.get("interrupted") and summary.get("final_eval") is not None
+        ended = exit_path(out, run["run_name"]).is_file()
         rows.append(dict(
             run_name=run["run_name"], cell=run["cell"], seed=run["seed"], **run.get("settings", {}),
-            status="finished" if finished else "failed",
+            status="finished" if finished else "failed" if ended else "unfinished",
             converged=bool(finished and summary["converged"]),
             steps_to_convergence=summary["steps_to_convergence"] if finished else None,
             final_success=summary["final_eval"]["success_rate"] if finished else None,
@@ -171,12 +179,12 @@ def write_report(args: ReportArgs) -> None:
         writer.writeheader()
         writer.writerows(rows)
     cells = aggregate(rows)
-    lines = ["| cell | runs | converged | env steps to convergence (mean ± 90% CI) | final success (mean) | failed |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| cell | runs | converged | env steps to convergence (mean ± 90% CI) | final success (mean) | failed "
+             "| unfinished |", "|---|---|---|---|---|---|---|"]
     for c in cells:
         success = "–" if np.isnan(c["final_success_mean"]) else f"{c['final_success_mean']:.0%}"
         lines.append(f"| {c['cell']} | {c['runs']} | {c['converged']}/{c['finished']} | "
-                     f"{fmt_steps(c['steps_mean'], c['steps_ci90'])} | {success} | {c['failed']} |")
+                     f"{fmt_steps(c['steps_mean'], c['steps_ci90'])} | {success} | {c['failed']} | {c['unfinished']} |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
 
     # The paper's Figure 3: env steps to convergence per cell, with 90% CIs.

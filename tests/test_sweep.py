@@ -22,13 +22,14 @@ def test_report_aggregation_by_hand():
             for s, f in [(1e6, 0.9), (2e6, 1.0), (4e6, 0.95)]]
     rows += [dict(cell="A", status="finished", converged=False, steps_to_convergence=None, final_success=0.5),
              dict(cell="A", status="failed", converged=False, steps_to_convergence=None, final_success=None),
+             dict(cell="A", status="unfinished", converged=False, steps_to_convergence=None, final_success=None),
              dict(cell="B", status="finished", converged=True, steps_to_convergence=3e6, final_success=1.0)]
     a, b = aggregate(rows)
     # Convergence over the 3 converged seeds: mean 7/3 M; 90% CI half-width t(0.95, 2) * s / sqrt(3).
     s = math.sqrt(((1 - 7 / 3) ** 2 + (2 - 7 / 3) ** 2 + (4 - 7 / 3) ** 2) / 2) * 1e6
     assert a["steps_mean"] == pytest.approx(7e6 / 3)
     assert a["steps_ci90"] == pytest.approx(2.919986 * s / math.sqrt(3), rel=1e-5)
-    assert (a["runs"], a["finished"], a["failed"], a["converged"]) == (5, 4, 1, 3)
+    assert (a["runs"], a["finished"], a["failed"], a["unfinished"], a["converged"]) == (6, 4, 1, 1, 3)
     assert a["final_success_mean"] == pytest.approx((0.9 + 1.0 + 0.95 + 0.5) / 4)
     assert b["steps_mean"] == 3e6 and math.isnan(b["steps_ci90"]) and b["converged"] == 1
     assert math.isnan(mean_ci([])[0])
@@ -58,4 +59,15 @@ def test_smoke_sweep_on_local_ray_reruns_skip_and_failures_are_reported(pick_dem
     log = run_script("scripts/sweep.py", "run", "--grid", grid, "--seeds", 0, "--out", tmp_path / "bad", timeout=600)
     assert "1 done, 1 failed" in log and "num-demos=999__seed0: FAILED (exit 2)" in log
     assert "asked for 999 demos" in (tmp_path / "bad" / "logs" / "num-demos=999__seed0.log").read_text()
-    assert "| num-demos=999 | 1 | 0/0 | – | – | 1 |" in (tmp_path / "bad" / "results.md").read_text()
+    assert "| num-demos=999 | 1 | 0/0 | – | – | 1 | 0 |" in (tmp_path / "bad" / "results.md").read_text()
+
+
+def test_report_tells_failed_runs_from_queued_or_running_ones(tmp_path):
+    """A run the sweep saw end without a final summary failed; one it has not seen end (queued,
+    running, or killed with the whole sweep) is unfinished, and a report mid-sweep must say so."""
+    runs = [dict(run_name=f"num-demos=5__seed{s}", cell="num-demos=5", seed=s, settings={}) for s in (0, 1)]
+    (tmp_path / "sweep.json").write_text(json.dumps(dict(runs=runs)))
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "num-demos=5__seed0.exit").write_text("2\n")
+    run_script("scripts/sweep.py", "report", tmp_path, timeout=300)
+    assert "| num-demos=5 | 2 | 0/0 | – | – | 1 | 1 |" in (tmp_path / "results.md").read_text()
