@@ -129,3 +129,13 @@ def aggregate(rows: list[dict]) -> list[dict]:
                         converged=len(steps), steps_mean=mean, steps_ci90=half,
                         final_success_mean=float(np.mean(success)) if success else math.nan))
     return out
+
+
+def mean_milestones(summaries: list[dict]) -> dict[str, tuple[float, int]]:
+    """Per curriculum milestone (summary.json's `milestones`, e.g. all_at_least_stage_3, all_normal):
+    the mean env step over the runs that reached it, and how many did."""
+    steps = {}
+    for summary in summaries:
+        for name, reached in (summary.get("milestones") or {}).items():
+            steps.setdefault(name, []).append(reached["step"])
+    return {name: (float(np.mean(s)), len(s)) for name, s in steps.items()}

@@ -24,7 +24,7 @@ import tyro
 from typing_extensions import Annotated
 
 from aced_maniskill.errors import UsageError
-from aced_maniskill.sweeps import aggregate, load_grid, mean_ci, parse_overrides, trials
+from aced_maniskill.sweeps import aggregate, load_grid, mean_ci, mean_milestones, parse_overrides, trials
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -193,9 +193,13 @@ def write_report(args: ReportArgs) -> None:
     means = [0 if np.isnan(c["steps_mean"]) else c["steps_mean"] / 1e6 for c in cells]
     errs = [0 if np.isnan(c["steps_ci90"]) else c["steps_ci90"] / 1e6 for c in cells]
     ax.bar(x, means, yerr=errs, capsize=3, color="tab:blue")
+    # A cell with no converged seed has no bar: say so rather than let it read as zero steps.
+    for i, c in enumerate(cells):
+        ax.annotate(f"{c['converged']}/{c['finished']} conv.", (x[i], means[i] + errs[i]), ha="center",
+                    va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points")
     ax.set_xticks(x, [c["cell"].replace("__", "\n") for c in cells], fontsize=7)
     ax.set_ylabel("env steps to convergence (M)")
-    ax.set_title(f"{out.name}: mean over converged seeds, 90% CI")
+    ax.set_title(f"{out.name}: mean over converged seeds, 90% CI", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "convergence.png", dpi=120)
     plt.close(fig)
@@ -203,11 +207,8 @@ def write_report(args: ReportArgs) -> None:
     # Learning curves: mean and 90% CI over seeds of the in-training evaluations.
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for cell in dict.fromkeys(r["cell"] for r in rows):
-        curves = []
-        for r in rows:
-            summary = read_summary(out / r["run_name"]) if r["cell"] == cell else None
-            if summary and summary.get("evals"):
-                curves.append([(e["step"], e["success_rate"]) for e in summary["evals"]])
+        summaries = [s for r in rows if r["cell"] == cell and (s := read_summary(out / r["run_name"]))]
+        curves = [[(e["step"], e["success_rate"]) for e in s["evals"]] for s in summaries if s.get("evals")]
         if not curves:
             continue
         n = min(len(c) for c in curves)
@@ -216,9 +217,19 @@ def write_report(args: ReportArgs) -> None:
         stats = [mean_ci(values[:, i].tolist()) for i in range(n)]
         mean = np.array([m for m, _ in stats])
         half = np.nan_to_num(np.array([h for _, h in stats]))
-        ax.plot(steps / 1e6, mean, label=cell)
+        line, = ax.plot(steps / 1e6, mean, label=cell)
         ax.fill_between(steps / 1e6, mean - half, mean + half, alpha=0.2)
-    ax.set_xlabel("env steps (M)")
+        # Curriculum milestones (mean over the seeds that reached them): every worker at stage >= k
+        # as a numbered tick, every worker on the task's own initial states as a dotted line.
+        for name, (step, _) in mean_milestones(summaries).items():
+            if name.startswith("all_at_least_stage_"):
+                ax.plot(step / 1e6, 0, marker="^", color=line.get_color(), clip_on=False)
+                ax.annotate(name.rsplit("_", 1)[1], (step / 1e6, 0), xytext=(0, 5), textcoords="offset points",
+                            ha="center", fontsize=6, color=line.get_color())
+            elif name == "all_normal":
+                ax.axvline(step / 1e6, color=line.get_color(), linestyle=":", linewidth=1)
+    ax.set_xlabel("env steps (M)   (▲k: every worker at stage ≥ k;  dotted: every worker on normal resets)",
+                  fontsize=7)
     ax.set_ylabel("eval success")
     ax.set_ylim(-0.02, 1.02)
     ax.legend(fontsize=6)

@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from aced_maniskill.sweeps import aggregate, flags, load_grid, mean_ci, trials
+from aced_maniskill.sweeps import aggregate, flags, load_grid, mean_ci, mean_milestones, trials
 from conftest import run_script
 
 
@@ -33,6 +33,14 @@ def test_report_aggregation_by_hand():
     assert a["final_success_mean"] == pytest.approx((0.9 + 1.0 + 0.95 + 0.5) / 4)
     assert b["steps_mean"] == 3e6 and math.isnan(b["steps_ci90"]) and b["converged"] == 1
     assert math.isnan(mean_ci([])[0])
+
+
+def test_curve_milestones_average_over_the_seeds_that_reached_them():
+    summaries = [dict(milestones=dict(all_at_least_stage_2=dict(step=10240), all_normal=dict(step=51200))),
+                 dict(milestones=dict(all_at_least_stage_2=dict(step=20480))),
+                 dict(milestones={}), dict()]
+    m = mean_milestones(summaries)
+    assert m == {"all_at_least_stage_2": (15360.0, 2), "all_normal": (51200.0, 1)}
 
 
 def test_smoke_sweep_on_local_ray_reruns_skip_and_failures_are_reported(pick_demos, tmp_path):
