@@ -15,13 +15,23 @@ import torch
 
 from aced_maniskill.errors import UsageError
 
-# Settings a resumed run may change; every other one is the checkpoint's.
+# Settings a resumed run may change (where given a non-default value; else the checkpoint's); every
+# other one is the checkpoint's.
 RESUMABLE_FIELDS = {
     "total_timesteps", "run_name", "runs_dir", "resume", "eval_every", "eval_episodes", "final_eval_episodes",
     "eval_stages", "save_every", "stop_on_convergence", "capture_video", "save_buffer", "debug",
     # The warm start is in the checkpoint: BC settings no longer matter.
     "bc_epochs", "bc_lr", "bc_batch_size", "bc_heldout", "bc_patience", "bc",
 }
+# Settings an evaluation of a checkpoint takes from its command line; the policy is rebuilt with the
+# checkpoint's others, and --eval-stages starts from the checkpoint's demos unless given others.
+EVALUATION_FIELDS = RESUMABLE_FIELDS | {
+    "checkpoint", "evaluate", "eval_seed", "num_eval_envs", "seed", "sim_backend", "torch_threads",
+}
+EVALUATION_DEMO_FIELDS = {"demo_path", "num_demos", "c_max"}
+# A resume or an evaluation writes where its command line says (a fresh name if none), never into
+# the checkpoint's folder unasked: that folder may hold a later checkpoint of the same run.
+RUN_FOLDER_FIELDS = {"run_name", "runs_dir"}
 # In-training evaluations use seeds from here on, disjoint from the final evaluation's.
 TRAIN_EVAL_SEED_OFFSET = 100_000
 
@@ -42,39 +52,63 @@ def save_checkpoint(path: Path, **state) -> None:
     os.replace(tmp, path)  # atomic: a crash mid-save never leaves a broken checkpoint
 
 
-def load_checkpoint(path: str, env_id: Optional[str] = None, device="cpu") -> dict:
-    """A checkpoint written by save_checkpoint, or a UsageError that says what is wrong with it."""
+def load_checkpoint(path: str, keys: tuple = ()) -> dict:
+    """A checkpoint written by save_checkpoint that holds `keys` (what the calling script saves),
+    or a UsageError that says what is wrong with it."""
     p = Path(path)
     if not p.is_file():
         raise UsageError(f"checkpoint {p} does not exist: give the checkpoint.pt of a run folder")
     try:
-        ckpt = torch.load(p, map_location=device, weights_only=False)
+        ckpt = torch.load(p, map_location="cpu", weights_only=False)
     except Exception as e:  # torch raises several types for truncated or foreign files
         raise UsageError(f"checkpoint {p} cannot be read ({type(e).__name__}: {str(e)[:120]}): it is corrupt or "
                          f"not a checkpoint; use another one (runs save checkpoint.pt atomically)") from None
     if not isinstance(ckpt, dict) or "args" not in ckpt:
         raise UsageError(f"{p} is not a training checkpoint of this project")
-    if env_id is not None and ckpt["args"].get("env_id") != env_id:
-        raise UsageError(f"checkpoint {p} was trained on {ckpt['args'].get('env_id')}, not {env_id}: "
-                         f"pass --env-id {ckpt['args'].get('env_id')}")
+    missing = [k for k in keys if k not in ckpt]
+    if missing:
+        raise UsageError(f"checkpoint {p} was written by another training script (it holds no {missing[0]!r}): "
+                         f"resume or evaluate it with the script that trained it")
     return ckpt
 
 
-def resume_args(cli, ckpt_args: dict, defaults):
-    """The settings a resumed run continues with: the checkpoint's, except RESUMABLE_FIELDS.
-    A flag given with a value other than the default and the checkpoint's is refused by name."""
+def resume_args(cli, ckpt_args: dict, defaults, inherited=RESUMABLE_FIELDS, fresh=frozenset(),
+                why: str = "a resumed run keeps its settings; drop {flag} or start a new run"):
+    """The settings a resumed run continues with (or an evaluation rebuilds its policy with).
+    `fresh` fields are the command line's; `inherited` ones the command line's where given (a value
+    other than the default), else the checkpoint's, so a resume without --save-buffer keeps saving
+    the buffer; every other field is the checkpoint's, and a flag given with a value other than the
+    default and the checkpoint's is refused by name."""
     merged = {}
     for f in fields(cli):
         value, saved, default = getattr(cli, f.name), ckpt_args.get(f.name), getattr(defaults, f.name)
-        if f.name in RESUMABLE_FIELDS or f.name not in ckpt_args:
+        if f.name in fresh or f.name not in ckpt_args:
             merged[f.name] = value
-            continue
-        if value != default and value != saved:
+        elif f.name in inherited:
+            merged[f.name] = value if value != default else saved
+        elif value != default and value != saved:
             flag = "--" + f.name.replace("_", "-")
-            raise UsageError(f"{flag} {value} differs from the checkpoint's {saved}: a resumed run keeps its "
-                             f"settings; drop {flag} or start a new run")
-        merged[f.name] = saved
+            raise UsageError(f"{flag} {value} differs from the checkpoint's {saved}: " + why.format(flag=flag))
+        else:
+            merged[f.name] = saved
     return type(cli)(**merged)
+
+
+def settings_from_checkpoint(cli, defaults, keys: tuple):
+    """(settings, checkpoint) for --resume FILE or --checkpoint FILE --evaluate, else (cli, None).
+    Both take the checkpoint's env id, networks and task settings."""
+    if cli.resume and cli.evaluate:
+        raise UsageError("--resume continues training and --evaluate only evaluates: give one of them")
+    if cli.resume:
+        ckpt = load_checkpoint(cli.resume, keys)
+        return resume_args(cli, ckpt["args"], defaults, RESUMABLE_FIELDS - RUN_FOLDER_FIELDS, RUN_FOLDER_FIELDS), ckpt
+    if cli.evaluate:
+        if not cli.checkpoint:
+            raise UsageError("--evaluate needs --checkpoint FILE (a run folder's checkpoint.pt)")
+        ckpt = load_checkpoint(cli.checkpoint, keys)
+        why = "an evaluation rebuilds the policy with the checkpoint's settings; drop {flag}"
+        return resume_args(cli, ckpt["args"], defaults, EVALUATION_DEMO_FIELDS, EVALUATION_FIELDS, why), ckpt
+    return cli, None
 
 
 def rng_state(envs=None) -> dict:
@@ -139,7 +173,8 @@ def end_run(run_dir: Path, summary: dict, save: Callable[[], None], global_step:
     save()
     write_json(run_dir / "summary.json", summary)
     if interrupted:
-        print(f"stopped by {interrupted} at step {global_step}; continue with --resume {run_dir / 'checkpoint.pt'}",
+        print(f"stopped by {interrupted} at step {global_step}; continue with --resume {run_dir / 'checkpoint.pt'} "
+              f"--runs-dir {run_dir.parent} --run-name {run_dir.name}",
               flush=True)
     else:
         print(f"final eval: success {final['success_rate']:.0%} on {final['num_episodes']} episodes from the true "

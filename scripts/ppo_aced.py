@@ -23,11 +23,11 @@ from torch.utils.tensorboard import SummaryWriter
 from aced_maniskill.advantages import compute_gae
 from aced_maniskill.bc import behaviour_cloning, mean_nll
 from aced_maniskill.curriculum import CurriculumController
-from aced_maniskill.errors import UsageError, run_cli
+from aced_maniskill.errors import run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.runs import (
-    StopRequest, converged_at, end_run, load_checkpoint, make_run_dir, note_resume, resume_args, rng_state,
-    save_checkpoint, set_rng_state, write_json,
+    StopRequest, converged_at, end_run, make_run_dir, note_resume, rng_state, save_checkpoint, set_rng_state,
+    settings_from_checkpoint, write_json,
 )
 from aced_maniskill.config import check_args, curriculum_workers, load_run_demos, task_defaults
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
@@ -149,9 +149,9 @@ class Args:
     runs_dir: str = "runs"
     """folder of run folders"""
     resume: Optional[str] = None
-    """checkpoint to continue training from (the run keeps the checkpoint's settings)"""
+    """checkpoint to continue training from (keeps its settings; writes to --run-name, a fresh folder if none)"""
     checkpoint: Optional[str] = None
-    """checkpoint to evaluate (with --evaluate)"""
+    """checkpoint to evaluate (with --evaluate; the policy is rebuilt with its settings)"""
     evaluate: bool = False
     """only evaluate --checkpoint for final-eval-episodes episodes"""
     stop_on_convergence: bool = False
@@ -234,16 +234,11 @@ class Agent(nn.Module):
 
 
 def main(args: Args):
-    ckpt = None
-    if args.resume:
-        ckpt = load_checkpoint(args.resume, args.env_id)
-        args = resume_args(args, ckpt["args"], Args())
+    args, saved = settings_from_checkpoint(args, Args(), keys=("agent",))
+    ckpt, eval_ckpt = (None, saved) if args.evaluate else (saved, None)  # resuming / evaluating
     check_args(args)
     args = resolve_defaults(args)
-    if args.evaluate and not args.checkpoint:
-        raise UsageError("--evaluate needs --checkpoint FILE (a run folder's checkpoint.pt)")
-    eval_ckpt = load_checkpoint(args.checkpoint, args.env_id) if args.evaluate else None
-    run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None or args.evaluate)
+    run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -254,13 +249,14 @@ def main(args: Args):
     # A run that uses none of these (--no-bc --no-aced, running normalisation) reads no demo file.
     obs_norm = args.obs_norm if args.obs_norm != "auto" else ("demos" if args.aced or args.bc else "running")
     use_bc = args.bc and args.bc_epochs > 0 and ckpt is None and not args.evaluate
-    demo_path, demos = load_run_demos(args, needed=args.aced or use_bc or obs_norm == "demos" or args.eval_stages,
+    needed = args.eval_stages or not args.evaluate and (args.aced or use_bc or obs_norm == "demos")
+    demo_path, demos = load_run_demos(args, needed=needed,
                                       device=device, c_max=args.c_max if args.aced or args.eval_stages else None)
 
     eval_envs = make_env(args, args.num_eval_envs, args.seed + 10_000, train=False,
                          video_dir=str(run_dir / "videos") if args.capture_video else None)
     agent = Agent(eval_envs.obs_dim, eval_envs.action_dim, args.min_std).to(device)
-    if obs_norm == "demos":
+    if obs_norm == "demos" and not args.evaluate:  # an evaluation loads the checkpoint's
         agent.normalizer.fit(demos.obs)
     policy = lambda obs: agent.act(obs.to(device))  # noqa: E731  (deterministic: the mean action)
 

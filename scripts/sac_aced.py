@@ -28,8 +28,8 @@ from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.replay import ReplayBuffer, sample_mixed
 from aced_maniskill.runs import (
-    StopRequest, converged_at, end_run, load_checkpoint, make_run_dir, note_resume, resume_args, rng_state,
-    save_checkpoint, set_rng_state, write_json,
+    StopRequest, converged_at, end_run, make_run_dir, note_resume, rng_state, save_checkpoint, set_rng_state,
+    settings_from_checkpoint, write_json,
 )
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
@@ -151,9 +151,9 @@ class Args:
     runs_dir: str = "runs"
     """folder of run folders"""
     resume: Optional[str] = None
-    """checkpoint to continue training from (the run keeps the checkpoint's settings)"""
+    """checkpoint to continue training from (keeps its settings; writes to --run-name, a fresh folder if none)"""
     checkpoint: Optional[str] = None
-    """checkpoint to evaluate (with --evaluate)"""
+    """checkpoint to evaluate (with --evaluate; the policy is rebuilt with its settings)"""
     evaluate: bool = False
     """only evaluate --checkpoint for final-eval-episodes episodes"""
     stop_on_convergence: bool = False
@@ -279,16 +279,11 @@ def critic_target(rewards, terminated, next_q, gamma: float, next_log_prob=None,
 
 
 def main(args: Args):
-    ckpt = None
-    if args.resume:
-        ckpt = load_checkpoint(args.resume, args.env_id)
-        args = resume_args(args, ckpt["args"], Args())
+    args, saved = settings_from_checkpoint(args, Args(), keys=("actor", "normalizer"))
+    ckpt, eval_ckpt = (None, saved) if args.evaluate else (saved, None)  # resuming / evaluating
     check_args(args)
     args = resolve_defaults(args)
-    if args.evaluate and not args.checkpoint:
-        raise UsageError("--evaluate needs --checkpoint FILE (a run folder's checkpoint.pt)")
-    eval_ckpt = load_checkpoint(args.checkpoint, args.env_id) if args.evaluate else None
-    run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None or args.evaluate)
+    run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -298,7 +293,8 @@ def main(args: Args):
 
     obs_norm = args.obs_norm if args.obs_norm != "auto" else (
         "demos" if args.aced or args.demo_replay or args.bc_epochs else "running")
-    needed = args.aced or args.demo_replay or args.bc_epochs > 0 or obs_norm == "demos" or args.eval_stages
+    needed = args.eval_stages or not args.evaluate and (
+        args.aced or args.demo_replay or args.bc_epochs > 0 or obs_norm == "demos")
     demo_path, demos = load_run_demos(args, needed=needed, device=device,
                                       c_max=args.c_max if args.aced or args.eval_stages else None)
 
@@ -306,7 +302,7 @@ def main(args: Args):
                          video_dir=str(run_dir / "videos") if args.capture_video else None)
     obs_dim, action_dim = eval_envs.obs_dim, eval_envs.action_dim
     normalizer = ObsNormalizer(obs_dim).to(device)
-    if obs_norm == "demos":
+    if obs_norm == "demos" and not args.evaluate:  # an evaluation loads the checkpoint's
         normalizer.fit(demos.obs)
     actor = Actor(obs_dim, action_dim, args.hidden, stochastic=sac).to(device)
     qf = QEnsemble(obs_dim, action_dim, args.num_q, args.hidden, args.layer_norm).to(device)

@@ -34,6 +34,8 @@ def fails(*args):
     (PPO, ["--evaluate"], "--evaluate needs --checkpoint"),
     (PPO, ["--evaluate", "--checkpoint", "nowhere/checkpoint.pt"], "checkpoint nowhere/checkpoint.pt does not exist"),
     (PPO, ["--resume", "nowhere/checkpoint.pt"], "checkpoint nowhere/checkpoint.pt does not exist"),
+    (SAC, ["--resume", "a/checkpoint.pt", "--evaluate", "--checkpoint", "a/checkpoint.pt"],
+     "--resume continues training and --evaluate only evaluates: give one of them"),
     (SAC, ["--demo-ratio", 1.5], "--demo-ratio must lie in [0, 1)"),
     (SAC, ["--utd", 0], "--utd must be positive"),
     (GEN, ["--env-id", "NoSuchTask-v1"], "no plan for NoSuchTask-v1"),
@@ -64,10 +66,18 @@ def test_corrupt_and_foreign_checkpoints(pick_demos, tmp_path):
                "--bc-epochs", 1, "--final-eval-episodes", 1, "--num-eval-envs", 1)
     ckpt = tmp_path / "bc" / "checkpoint.pt"
     err = fails(PPO, "--env-id", "StackCubeBinary-v1", "--evaluate", "--checkpoint", ckpt, "--runs-dir", tmp_path)
-    assert "was trained on PickCubeBinary-v1, not StackCubeBinary-v1: pass --env-id PickCubeBinary-v1" in err
+    assert ("--env-id StackCubeBinary-v1 differs from the checkpoint's PickCubeBinary-v1: an evaluation rebuilds "
+            "the policy with the checkpoint's settings; drop --env-id") in err
+    err = fails(SAC, "--evaluate", "--checkpoint", ckpt, "--runs-dir", tmp_path)
+    assert "was written by another training script (it holds no 'actor')" in err
     broken = tmp_path / "broken.pt"
     broken.write_bytes(ckpt.read_bytes()[:1000])
     assert "is corrupt or not a checkpoint" in fails(PPO, "--resume", broken, "--runs-dir", tmp_path)
+    # An evaluation never writes into a folder that holds a run.
+    before = {f.name: f.read_bytes() for f in (tmp_path / "bc").iterdir()}
+    err = fails(PPO, "--evaluate", "--checkpoint", ckpt, "--runs-dir", tmp_path, "--run-name", "bc")
+    assert "already holds a run" in err
+    assert before == {f.name: f.read_bytes() for f in (tmp_path / "bc").iterdir()}
 
 
 def test_a_fresh_run_never_overwrites_a_run_folder(pick_demos, tmp_path):
@@ -119,4 +129,4 @@ def test_sigint_saves_a_checkpoint_and_an_interrupted_summary(pick_demos, tmp_pa
     ckpt = torch.load(tmp_path / "sig" / "checkpoint.pt", weights_only=False)
     assert summary["interrupted"] == "SIGINT" and ckpt["iteration"] >= 3
     assert summary["total_env_steps"] == ckpt["global_step"] == 64 * ckpt["iteration"]
-    assert "continue with --resume" in out
+    assert f"continue with --resume {tmp_path / 'sig' / 'checkpoint.pt'} --runs-dir {tmp_path} --run-name sig" in out

@@ -124,16 +124,25 @@ def test_smoke_run_writes_logs_checkpoint_summary(algo, which, pick_demos, stack
     assert summary["demo_transitions"] > 0 and len(summary["evals"]) == 2
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ckpt["global_step"] == 1024 and (ckpt["actor_target"] is None) == (algo == "sac")
+    if which == "stack":
+        # --evaluate rebuilds the policy from the checkpoint's settings (algo, env, --hidden 32 32) and
+        # starts --eval-stages from its demos and C_max 3, none of it repeated on the command line.
+        log = run_script("scripts/sac_aced.py", "--checkpoint", run / "checkpoint.pt", "--evaluate", "--eval-stages",
+                         "--runs-dir", tmp_path, "--run-name", "ev", "--final-eval-episodes", 1, "--num-eval-envs", 1)
+        result = json.loads((tmp_path / "ev" / "eval.json").read_text())
+        assert result["global_step"] == 1024 and result["num_episodes"] == 1
+        assert sorted(result["from_stages"]) == ["1", "2", "3"] and "generating the default demos" not in log
 
 
 def test_resume_continues_at_the_same_step_stages_and_buffer(pick_demos, tmp_path):
     common = ["scripts/sac_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE,
-              "--threshold", 0.5, "--window", 1, "--check-every-steps", 256, "--curriculum-workers", 2, "--save-buffer"]
-    run_script(*common, "--total-timesteps", 1024, "--run-name", "first")
+              "--threshold", 0.5, "--window", 1, "--check-every-steps", 256, "--curriculum-workers", 2]
+    run_script(*common, "--total-timesteps", 1024, "--run-name", "first", "--save-buffer")
     first = torch.load(tmp_path / "first" / "checkpoint.pt", weights_only=False)
     log = run_script(*common, "--total-timesteps", 1536, "--run-name", "second", "--resume", tmp_path / "first" / "checkpoint.pt")
     assert "at iteration 4, step 1024, replay 1024 transitions" in log
     second = torch.load(tmp_path / "second" / "checkpoint.pt", weights_only=False)
+    # --save-buffer carried over from the checkpoint without being repeated.
     assert second["global_step"] == 1536 and second["buffer"]["size"] == 1536
     # The buffer carried over: its first 1024 transitions are the first run's.
     assert torch.equal(second["buffer"]["data"]["obs"][:1024], first["buffer"]["data"]["obs"])
