@@ -40,8 +40,9 @@ def make_run_dir(runs_dir: str, run_name: str, resuming: bool) -> Path:
     """The run folder. A fresh run never writes into a folder that holds another run's results."""
     path = Path(runs_dir) / run_name
     if not resuming and path.exists() and any(path.iterdir()):
-        raise UsageError(f"run folder {path} already holds a run: continue it with --resume {path / 'checkpoint.pt'} "
-                         f"or choose another --run-name")
+        ckpt = path / "checkpoint.pt"
+        hint = f"continue it with --resume {ckpt} or choose" if ckpt.is_file() else "choose"
+        raise UsageError(f"run folder {path} already holds a run: {hint} another --run-name")
     path.mkdir(parents=True, exist_ok=True)
     return path
 

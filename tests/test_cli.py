@@ -76,8 +76,14 @@ def test_corrupt_and_foreign_checkpoints(pick_demos, tmp_path):
     # An evaluation never writes into a folder that holds a run.
     before = {f.name: f.read_bytes() for f in (tmp_path / "bc").iterdir()}
     err = fails(PPO, "--evaluate", "--checkpoint", ckpt, "--runs-dir", tmp_path, "--run-name", "bc")
-    assert "already holds a run" in err
+    assert "already holds a run: continue it with --resume" in err
     assert before == {f.name: f.read_bytes() for f in (tmp_path / "bc").iterdir()}
+    evaluation = [PPO, "--evaluate", "--checkpoint", ckpt, "--runs-dir", tmp_path, "--run-name", "ev",
+                  "--final-eval-episodes", 1, "--num-eval-envs", 1]
+    run_script(*evaluation)
+    first = (tmp_path / "ev" / "eval.json").read_bytes()
+    assert "already holds a run: choose another --run-name" in fails(*evaluation)  # no checkpoint to resume there
+    assert (tmp_path / "ev" / "eval.json").read_bytes() == first
 
 
 def test_a_fresh_run_never_overwrites_a_run_folder(pick_demos, tmp_path):
