@@ -31,19 +31,12 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 import aced_maniskill  # noqa: F401  (registers the tasks)
 from aced_maniskill.demos import trajectory_paths
 from aced_maniskill.expert import StraightLineExpert
+from aced_maniskill.vector_envs import env_kwargs, worker_context
 
 SOURCE_DESC = (
     "ACED straight-line expert: straight Cartesian lines above the object, down to it, grasp, lift, "
     "over the goal, onto the goal (stacking: base cube first, then the top cube)"
 )
-
-
-def env_kwargs_for(control_mode: str, sim_backend: str, goal_thresh: Optional[float] = None) -> dict:
-    # What the json's env_info records: enough for ManiSkill's replay tool to rebuild the env.
-    kwargs = dict(obs_mode="state", control_mode=control_mode, reward_mode="sparse", sim_backend=sim_backend)
-    if goal_thresh is not None:
-        kwargs["goal_thresh"] = goal_thresh
-    return kwargs
 
 
 def record_attempts(
@@ -55,7 +48,7 @@ def record_attempts(
     Returns (seed, success) per attempt, in the order they lie in the part file.
     """
     part_path = Path(part_path)
-    kwargs = env_kwargs_for(control_mode, sim_backend, goal_thresh)
+    kwargs = env_kwargs(control_mode, goal_thresh=goal_thresh, sim_backend=sim_backend)
     env = gym.make(env_id, num_envs=num_envs, **kwargs)
     max_steps = gym_utils.find_max_episode_steps_value(env)
     env = RecordEpisode(
@@ -96,7 +89,7 @@ def record_attempts(
 
 def select_demos(
     parts: Sequence[tuple[str, list[tuple[int, bool]]]], out_path: str, num_demos: int,
-    keep_failures: bool, env_kwargs: dict, generation: Optional[dict] = None,
+    keep_failures: bool, recorded_kwargs: dict, generation: Optional[dict] = None,
 ) -> dict:
     """Copy the first `num_demos` successes (and, with keep_failures, the failures among them)
     in seed order from the part files into `out_path`, written under a temporary name first."""
@@ -127,7 +120,7 @@ def select_demos(
             episodes.append(ep)
             lengths.append(ep["elapsed_steps"])
     meta = dict(meta)
-    meta["env_info"] = dict(meta["env_info"], env_kwargs=env_kwargs)
+    meta["env_info"] = dict(meta["env_info"], env_kwargs=recorded_kwargs)
     meta["episodes"] = episodes
     if generation is not None:
         meta["generation"] = generation
@@ -184,7 +177,7 @@ def generate_demos(
         generation = dict(seed=seed, sim_backend=sim_backend, keep_failures=keep_failures,
                           **(dict(num_envs=num_envs) if sim_backend == "gpu" else dict(chunk_size=chunk_size)))
         summary = select_demos(parts, str(out), num_demos, keep_failures,
-                               env_kwargs_for(control_mode, sim_backend, goal_thresh), generation)
+                               env_kwargs(control_mode, goal_thresh=goal_thresh, sim_backend=sim_backend), generation)
     finally:
         shutil.rmtree(parts_dir, ignore_errors=True)
     summary.update(out=str(out), seconds=time.time() - start_time, env_id=env_id)
@@ -194,7 +187,7 @@ def generate_demos(
 def _record_on_cpu_workers(env_id, seeds, parts_dir, first_part, control_mode, num_workers, chunk_size, goal_thresh):
     chunks = [seeds[i : i + chunk_size] for i in range(0, len(seeds), chunk_size)]
     names = [str(parts_dir / f"part_{first_part + i}.h5") for i in range(len(chunks))]
-    with ProcessPoolExecutor(max_workers=min(num_workers, len(chunks)), mp_context=get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=min(num_workers, len(chunks)), mp_context=get_context(worker_context())) as pool:
         futures = [pool.submit(record_attempts, env_id, c, n, control_mode, "cpu", 1, goal_thresh) for c, n in zip(chunks, names)]
         for name, future in zip(names, futures):
             yield name, future.result()

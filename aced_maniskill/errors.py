@@ -4,8 +4,6 @@ import os
 import sys
 from typing import Callable, TypeVar
 
-import tyro
-
 T = TypeVar("T")
 
 
@@ -14,11 +12,13 @@ class UsageError(ValueError):
 
 
 def run_cli(main: Callable[[T], object], args_type: type[T]) -> None:
-    """Parse `args_type` with tyro and run `main`. UsageError and the demo loader's DemoError print
-    one line and exit with status 2; ACED_DEBUG=1 (or --debug where a script has it) re-raises them."""
+    """Parse `args_type` (against a checkpoint's settings when resuming or evaluating: runs.parse_cli)
+    and run `main`. UsageError and the demo loader's DemoError print one line and exit with status 2;
+    ACED_DEBUG=1 (or --debug where a script has it) re-raises them."""
     from aced_maniskill.demos import DemoError  # the loader's own error type
+    from aced_maniskill.runs import parse_cli
 
-    args = tyro.cli(args_type)
+    args = parse_cli(args_type)
     try:
         main(args)
     except (UsageError, DemoError) as e:

@@ -88,6 +88,11 @@ class DemoResetMixin:
     def disable_curriculum(self) -> None:
         self._demos = None
 
+    def task_attr(self, name: str, default=None):
+        """An attribute the task may lack (goal_thresh is PickCube's, not StackCube's), or `default`.
+        A method, so a CPU worker answers it through `call` instead of raising, which ends the worker."""
+        return getattr(self, name, default)
+
     @property
     def curriculum_stages(self) -> Optional[torch.Tensor]:
         return None if self._demos is None else self._stages

@@ -15,8 +15,8 @@ import torch
 
 from aced_maniskill.errors import UsageError
 
-# Settings a resumed run may change (where given a non-default value; else the checkpoint's); every
-# other one is the checkpoint's.
+# Settings a resumed run may change (where given; else the checkpoint's); every other one is the
+# checkpoint's.
 RESUMABLE_FIELDS = {
     "total_timesteps", "run_name", "runs_dir", "resume", "eval_every", "eval_episodes", "final_eval_episodes",
     "eval_stages", "save_every", "stop_on_convergence", "capture_video", "save_buffer", "debug",
@@ -73,42 +73,67 @@ def load_checkpoint(path: str, keys: tuple = ()) -> dict:
     return ckpt
 
 
-def resume_args(cli, ckpt_args: dict, defaults, inherited=RESUMABLE_FIELDS, fresh=frozenset(),
-                why: str = "a resumed run keeps its settings; drop {flag} or start a new run"):
-    """The settings a resumed run continues with (or an evaluation rebuilds its policy with).
-    `fresh` fields are the command line's; `inherited` ones the command line's where given (a value
-    other than the default), else the checkpoint's, so a resume without --save-buffer keeps saving
-    the buffer; every other field is the checkpoint's, and a flag given with a value other than the
-    default and the checkpoint's is refused by name."""
-    merged = {}
+def _fresh_fields(cli) -> Optional[frozenset]:
+    """The fields a resume's (or an evaluation's) own command line decides; None for a fresh run."""
+    if getattr(cli, "resume", None) and not getattr(cli, "evaluate", False):
+        return frozenset(RUN_FOLDER_FIELDS)
+    if getattr(cli, "evaluate", False) and getattr(cli, "checkpoint", None):
+        return frozenset(EVALUATION_FIELDS)
+    return None
+
+
+def parse_cli(args_type: type, argv: Optional[list] = None):
+    """The script's Args from the command line. For --resume FILE or --checkpoint FILE --evaluate,
+    tyro parses against the checkpoint's settings as defaults, so a flag given at any value (the
+    class default included, e.g. --no-save-buffer) is told apart from a flag not given."""
+    import sys
+
+    import tyro
+
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    cli = tyro.cli(args_type, args=argv)
+    fresh = _fresh_fields(cli)
+    if fresh is None:
+        return cli
+    try:  # a missing or broken checkpoint is refused by name later, in settings_from_checkpoint
+        saved = torch.load(cli.resume or cli.checkpoint, map_location="cpu", weights_only=False, mmap=True)["args"]
+    except Exception:
+        return cli
+    defaults = args_type()
+    base = args_type(**{f.name: saved[f.name] if f.name in saved and f.name not in fresh else getattr(defaults, f.name)
+                        for f in fields(args_type)})
+    return tyro.cli(args_type, args=argv, default=base)
+
+
+def check_against_checkpoint(cli, ckpt_args: dict, free: set, why: str):
+    """A resumed run keeps the checkpoint's settings (an evaluation rebuilds its policy with them):
+    `cli` was parsed against them (parse_cli), so a field outside `free` that differs was given
+    with another value on the command line, and is refused by name."""
     for f in fields(cli):
-        value, saved, default = getattr(cli, f.name), ckpt_args.get(f.name), getattr(defaults, f.name)
-        if f.name in fresh or f.name not in ckpt_args:
-            merged[f.name] = value
-        elif f.name in inherited:
-            merged[f.name] = value if value != default else saved
-        elif value != default and value != saved:
+        if f.name in free or f.name not in ckpt_args:
+            continue
+        value, saved = getattr(cli, f.name), ckpt_args[f.name]
+        if value != saved:
             flag = "--" + f.name.replace("_", "-")
             raise UsageError(f"{flag} {value} differs from the checkpoint's {saved}: " + why.format(flag=flag))
-        else:
-            merged[f.name] = saved
-    return type(cli)(**merged)
+    return cli
 
 
-def settings_from_checkpoint(cli, defaults, keys: tuple):
+def settings_from_checkpoint(cli, keys: tuple):
     """(settings, checkpoint) for --resume FILE or --checkpoint FILE --evaluate, else (cli, None).
-    Both take the checkpoint's env id, networks and task settings."""
+    Both take the checkpoint's env id, networks and task settings; `cli` comes from parse_cli."""
     if cli.resume and cli.evaluate:
         raise UsageError("--resume continues training and --evaluate only evaluates: give one of them")
     if cli.resume:
         ckpt = load_checkpoint(cli.resume, keys)
-        return resume_args(cli, ckpt["args"], defaults, RESUMABLE_FIELDS - RUN_FOLDER_FIELDS, RUN_FOLDER_FIELDS), ckpt
+        why = "a resumed run keeps its settings; drop {flag} or start a new run"
+        return check_against_checkpoint(cli, ckpt["args"], RESUMABLE_FIELDS, why), ckpt
     if cli.evaluate:
         if not cli.checkpoint:
             raise UsageError("--evaluate needs --checkpoint FILE (a run folder's checkpoint.pt)")
         ckpt = load_checkpoint(cli.checkpoint, keys)
         why = "an evaluation rebuilds the policy with the checkpoint's settings; drop {flag}"
-        return resume_args(cli, ckpt["args"], defaults, EVALUATION_DEMO_FIELDS, EVALUATION_FIELDS, why), ckpt
+        return check_against_checkpoint(cli, ckpt["args"], EVALUATION_FIELDS | EVALUATION_DEMO_FIELDS, why), ckpt
     return cli, None
 
 

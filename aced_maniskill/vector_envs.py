@@ -6,6 +6,7 @@ is ManiSkill's behaviour) and return the true final observation, so a learner ca
 time-limit truncations and never bootstrap terminations, whatever the backend.
 """
 
+import multiprocessing
 from dataclasses import dataclass, field
 from typing import Optional, Sequence, Union
 
@@ -44,8 +45,13 @@ def task_terms(info: dict, num_envs: int) -> dict:
     return terms
 
 
-def env_kwargs(control_mode: str, reward_mode: str = "sparse", goal_thresh: Optional[float] = None) -> dict:
+def env_kwargs(control_mode: str, reward_mode: str = "sparse", goal_thresh: Optional[float] = None,
+               sim_backend: Optional[str] = None) -> dict:
+    """The kwargs every env of a run is made with (and a demo file's env_info records, with the
+    sim backend, so ManiSkill's replay tool can rebuild the env)."""
     kwargs = dict(obs_mode="state", control_mode=control_mode, reward_mode=reward_mode)
+    if sim_backend is not None:
+        kwargs["sim_backend"] = sim_backend
     if goal_thresh is not None:
         kwargs["goal_thresh"] = goal_thresh
     return kwargs
@@ -66,6 +72,14 @@ class _StageCache:
     def disable_curriculum(self) -> None:
         self._disable()
         self._pushed = None
+
+
+def worker_context() -> str:
+    """The start method of CPU env workers: forked from a server process that imported torch and
+    ManiSkill once, so a worker starts in about a second instead of re-importing them (7-15 s) as a
+    spawned one does. A forkserver, not a plain fork: the training process runs threads."""
+    multiprocessing.set_forkserver_preload(["aced_maniskill.vector_envs"])
+    return "forkserver"
 
 
 class CpuEnvFactory:
@@ -108,7 +122,7 @@ class CpuVectorEnv(_StageCache):
         self.device = torch.device("cpu")
         factories = [CpuEnvFactory(env_id, seed + i, kwargs, video_dir if i == 0 else None) for i in range(num_envs)]
         mode = AutoresetMode.SAME_STEP if autoreset else AutoresetMode.DISABLED
-        self.envs = AsyncVectorEnv(factories, context="spawn", autoreset_mode=mode)
+        self.envs = AsyncVectorEnv(factories, context=worker_context(), autoreset_mode=mode)
         self.obs_dim = self.envs.single_observation_space.shape[0]
         self.action_dim = self.envs.single_action_space.shape[0]
 
@@ -151,11 +165,9 @@ class CpuVectorEnv(_StageCache):
         self.envs.call("load_curriculum_demos", path, num_demos, c_max)
 
     def task_attr(self, name: str, default=None):
-        """An attribute of the task in the first worker (e.g. goal_thresh), or `default`."""
-        try:
-            return self.envs.get_attr(name)[0]
-        except AttributeError:
-            return default
+        """An attribute of the task in the first worker (e.g. goal_thresh), or `default` where the
+        task has none (get_attr would raise in every worker, and a worker that raises exits)."""
+        return self.envs.call("task_attr", name, default)[0]
 
     def _push_stages(self, stages: np.ndarray) -> None:
         self.envs.set_attr("curriculum_stages", [int(s) for s in stages])

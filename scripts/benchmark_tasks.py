@@ -12,7 +12,7 @@ import torch
 import tyro
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
-from aced_maniskill.vector_envs import CpuEnvFactory, env_kwargs
+from aced_maniskill.vector_envs import CpuEnvFactory, env_kwargs, worker_context
 
 
 @dataclass
@@ -44,7 +44,7 @@ def single_process(env_id: str, steps: int, control_mode: str) -> float:
 
 def vector(env_id: str, steps: int, workers: int, control_mode: str) -> float:
     envs = AsyncVectorEnv([CpuEnvFactory(env_id, i, env_kwargs(control_mode)) for i in range(workers)],
-                          context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
+                          context=worker_context(), autoreset_mode=AutoresetMode.SAME_STEP)
     envs.reset(seed=0)
     envs.action_space.seed(0)
     actions = [envs.action_space.sample() for _ in range(steps // workers)]

@@ -233,8 +233,54 @@ class Agent(nn.Module):
         return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(x).squeeze(-1)
 
 
+def clipped_surrogate(advantages, ratio, clip_coef: float):
+    """PPO's policy loss, -E[min(r A, clip(r, 1 - eps, 1 + eps) A)]: minimising it raises the
+    probability of actions with positive advantage, by at most the clip range per rollout."""
+    return torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
+
+
+def ppo_update(agent: Agent, optimizer, b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values,
+               args: Args) -> dict:
+    """CleanRL's PPO update: update_epochs passes over the rollout in num_minibatches minibatches."""
+    batch_size = len(b_obs)
+    minibatch_size = batch_size // args.num_minibatches
+    clipfracs, first_ratio_dev = [], None
+    for epoch in range(args.update_epochs):
+        b_inds = torch.randperm(batch_size, device=b_obs.device)
+        for start in range(0, batch_size, minibatch_size):
+            mb = b_inds[start : start + minibatch_size]
+            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
+            logratio = newlogprob - b_logprobs[mb]
+            ratio = logratio.exp()
+            with torch.no_grad():
+                if first_ratio_dev is None:  # rollout and update must agree before any step
+                    first_ratio_dev = (ratio - 1).abs().max().item()
+                approx_kl = ((ratio - 1) - logratio).mean()
+                clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+            mb_adv = b_advantages[mb]
+            if args.norm_adv:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            pg_loss = clipped_surrogate(mb_adv, ratio, args.clip_coef)
+            if args.clip_vloss:
+                v_clipped = b_values[mb] + (newvalue - b_values[mb]).clamp(-args.clip_coef, args.clip_coef)
+                v_loss = 0.5 * torch.max((newvalue - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
+            else:
+                v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
+            entropy_loss = entropy.mean()
+            loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+            optimizer.zero_grad()
+            loss.backward()
+            if args.max_grad_norm:
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            optimizer.step()
+        if args.target_kl is not None and approx_kl > args.target_kl:
+            break
+    return dict(value_loss=v_loss.item(), policy_loss=pg_loss.item(), entropy=entropy_loss.item(),
+                approx_kl=approx_kl.item(), clipfrac=float(np.mean(clipfracs)), first_minibatch_ratio_dev=first_ratio_dev)
+
+
 def main(args: Args):
-    args, saved = settings_from_checkpoint(args, Args(), keys=("agent",))
+    args, saved = settings_from_checkpoint(args, keys=("agent",))
     ckpt, eval_ckpt = (None, saved) if args.evaluate else (saved, None)  # resuming / evaluating
     check_args(args)
     args = resolve_defaults(args)
@@ -279,7 +325,6 @@ def main(args: Args):
     writer = SummaryWriter(str(run_dir))
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     batch_size = args.num_envs * args.num_steps
-    minibatch_size = batch_size // args.num_minibatches
     num_iterations = args.total_timesteps // batch_size
     check_period = max(1, round(args.check_every_steps / batch_size))
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -377,37 +422,7 @@ def main(args: Args):
             b_logprobs, b_advantages = logprobs_buf.reshape(-1), advantages.reshape(-1)
             b_returns, b_values = returns.reshape(-1), values_buf.reshape(-1)
 
-            clipfracs, first_ratio_dev = [], None
-            for epoch in range(args.update_epochs):
-                b_inds = torch.randperm(batch_size, device=device)
-                for start in range(0, batch_size, minibatch_size):
-                    mb = b_inds[start : start + minibatch_size]
-                    _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
-                    logratio = newlogprob - b_logprobs[mb]
-                    ratio = logratio.exp()
-                    with torch.no_grad():
-                        if first_ratio_dev is None:  # rollout and update must agree before any step
-                            first_ratio_dev = (ratio - 1).abs().max().item()
-                        approx_kl = ((ratio - 1) - logratio).mean()
-                        clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
-                    mb_adv = b_advantages[mb]
-                    if args.norm_adv:
-                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                    pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
-                    if args.clip_vloss:
-                        v_clipped = b_values[mb] + (newvalue - b_values[mb]).clamp(-args.clip_coef, args.clip_coef)
-                        v_loss = 0.5 * torch.max((newvalue - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
-                    else:
-                        v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
-                    entropy_loss = entropy.mean()
-                    loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
-                    optimizer.zero_grad()
-                    loss.backward()
-                    if args.max_grad_norm:
-                        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                    optimizer.step()
-                if args.target_kl is not None and approx_kl > args.target_kl:
-                    break
+            stats = ppo_update(agent, optimizer, b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values, args)
             if obs_norm == "running":
                 # After the update, so the update's log-probs match the rollout's.
                 agent.normalizer.update(b_obs)
@@ -419,12 +434,8 @@ def main(args: Args):
             y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
             var_y = np.var(y_true)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-            writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
-            writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
-            writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
-            writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
-            writer.add_scalar("losses/first_minibatch_ratio_dev", first_ratio_dev, global_step)
+            for key, value in stats.items():
+                writer.add_scalar(f"losses/{key}", value, global_step)
             writer.add_scalar("losses/explained_variance", np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y, global_step)
             writer.add_scalar("charts/policy_std", agent.std().mean().item(), global_step)
             sps = int(batch_size / (time.time() - rollout_start))

@@ -278,8 +278,124 @@ def critic_target(rewards, terminated, next_q, gamma: float, next_log_prob=None,
     return rewards + gamma * (~terminated).float() * value
 
 
+def sac_actor_loss(q_pi, log_prob, alpha: float):
+    """E[alpha * log pi(a | s) - mean_j Q_j(s, a)], a ~ pi: minimising it raises Q and entropy.
+    q_pi: [num_q, B]; log_prob: [B]."""
+    return (alpha * log_prob - q_pi.mean(0)).mean()
+
+
+def temperature_loss(log_alpha, log_prob, target_entropy: float):
+    """-alpha * E[log pi + target entropy]: alpha rises while the entropy is below the target."""
+    return -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
+
+
+@torch.no_grad()
+def polyak_update(online: nn.Module, target: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) * target + tau * online; the online network is left as it is."""
+    for p, tp in zip(online.parameters(), target.parameters()):
+        tp.lerp_(p, tau)
+
+
+class Learner:
+    """The networks, optimisers and gradient update of SAC or DDPG: the body of CleanRL's update,
+    kept in one object so a checkpoint saves it and a test can drive it on a task of its own."""
+
+    def __init__(self, obs_dim: int, action_dim: int, args: Args, device):
+        self.args, self.device, self.sac = args, device, args.algo == "sac"
+        self.normalizer = ObsNormalizer(obs_dim).to(device)
+        self.actor = Actor(obs_dim, action_dim, args.hidden, stochastic=self.sac).to(device)
+        self.qf = QEnsemble(obs_dim, action_dim, args.num_q, args.hidden, args.layer_norm).to(device)
+        self.qf_target = QEnsemble(obs_dim, action_dim, args.num_q, args.hidden, args.layer_norm).to(device)
+        self.qf_target.load_state_dict(self.qf.state_dict())
+        self.actor_target = None
+        if not self.sac:
+            self.actor_target = Actor(obs_dim, action_dim, args.hidden, stochastic=False).to(device)
+            self.actor_target.load_state_dict(self.actor.state_dict())
+        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr)
+        self.target_entropy = -float(action_dim)
+        self.log_alpha = torch.tensor(float(np.log(args.alpha)), device=device, requires_grad=True)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
+        self.num_updates = 0
+
+    def policy(self, obs):
+        """The deterministic action (evaluation)."""
+        return self.actor.deterministic(self.normalizer(obs.to(self.device)))
+
+    def explore(self, obs):
+        """The behaviour action: a sample (SAC) or the action plus Gaussian noise (DDPG)."""
+        x = self.normalizer(obs)
+        if self.sac:
+            return self.actor(x)[0]
+        action = self.actor.deterministic(x)
+        return (action + torch.randn_like(action) * self.args.exploration_noise).clamp(-1, 1)
+
+    def update(self, batch: dict) -> dict:
+        """One gradient update of the critics (and, every policy_frequency updates, actor and alpha)."""
+        args, sac = self.args, self.sac
+        x, next_x = self.normalizer(batch["obs"]), self.normalizer(batch["next_obs"])
+        alpha = self.log_alpha.exp().item() if sac else 0.0
+        with torch.no_grad():
+            if sac:
+                next_action, next_log_prob = self.actor(next_x)
+            else:
+                next_action, next_log_prob = self.actor_target.deterministic(next_x), None
+            subset = torch.randperm(args.num_q, device=self.device)[: args.num_min_q]
+            next_q = self.qf_target(next_x, next_action)[subset]
+            target = critic_target(batch["rewards"], batch["terminated"], next_q, args.gamma, next_log_prob, alpha)
+        q = self.qf(x, batch["actions"])
+        q_loss = 0.5 * ((q - target.unsqueeze(0)) ** 2).mean(1).sum()
+        self.q_optimizer.zero_grad()
+        q_loss.backward()
+        self.q_optimizer.step()
+        stats = dict(q_loss=q_loss.item(), q_mean=q.mean().item(), target_mean=target.mean().item())
+        self.num_updates += 1
+        if self.num_updates % args.policy_frequency == 0:
+            if sac:
+                action, log_prob = self.actor(x)
+                actor_loss = sac_actor_loss(self.qf(x, action), log_prob, alpha)
+            else:
+                actor_loss = -self.qf(x, self.actor.deterministic(x))[0].mean()
+            self.actor_optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor_optimizer.step()
+            stats["actor_loss"] = actor_loss.item()
+            if sac and args.autotune:
+                alpha_loss = temperature_loss(self.log_alpha, log_prob, self.target_entropy)
+                self.alpha_optimizer.zero_grad()
+                alpha_loss.backward()
+                self.alpha_optimizer.step()
+                stats["entropy"] = -log_prob.mean().item()
+        if self.num_updates % args.target_period == 0:
+            polyak_update(self.qf, self.qf_target, args.tau)
+            if self.actor_target is not None:
+                polyak_update(self.actor, self.actor_target, args.tau)
+        return stats
+
+    def state_dict(self) -> dict:
+        return dict(actor=self.actor.state_dict(), qf=self.qf.state_dict(), qf_target=self.qf_target.state_dict(),
+                    actor_target=self.actor_target.state_dict() if self.actor_target else None,
+                    normalizer=self.normalizer.state_dict(), log_alpha=self.log_alpha.detach().clone(),
+                    q_optimizer=self.q_optimizer.state_dict(), actor_optimizer=self.actor_optimizer.state_dict(),
+                    alpha_optimizer=self.alpha_optimizer.state_dict(), num_updates=self.num_updates)
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.qf.load_state_dict(state["qf"])
+        self.qf_target.load_state_dict(state["qf_target"])
+        if self.actor_target is not None:
+            self.actor_target.load_state_dict(state["actor_target"])
+        self.normalizer.load_state_dict(state["normalizer"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.q_optimizer.load_state_dict(state["q_optimizer"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        self.num_updates = state["num_updates"]
+
+
 def main(args: Args):
-    args, saved = settings_from_checkpoint(args, Args(), keys=("actor", "normalizer"))
+    args, saved = settings_from_checkpoint(args, keys=("actor", "normalizer"))
     ckpt, eval_ckpt = (None, saved) if args.evaluate else (saved, None)  # resuming / evaluating
     check_args(args)
     args = resolve_defaults(args)
@@ -301,22 +417,11 @@ def main(args: Args):
     eval_envs = make_env(args, args.num_eval_envs, args.seed + 10_000, train=False,
                          video_dir=str(run_dir / "videos") if args.capture_video else None)
     obs_dim, action_dim = eval_envs.obs_dim, eval_envs.action_dim
-    normalizer = ObsNormalizer(obs_dim).to(device)
+    learner = Learner(obs_dim, action_dim, args, device)
+    actor, normalizer, log_alpha = learner.actor, learner.normalizer, learner.log_alpha
     if obs_norm == "demos" and not args.evaluate:  # an evaluation loads the checkpoint's
         normalizer.fit(demos.obs)
-    actor = Actor(obs_dim, action_dim, args.hidden, stochastic=sac).to(device)
-    qf = QEnsemble(obs_dim, action_dim, args.num_q, args.hidden, args.layer_norm).to(device)
-    qf_target = QEnsemble(obs_dim, action_dim, args.num_q, args.hidden, args.layer_norm).to(device)
-    qf_target.load_state_dict(qf.state_dict())
-    actor_target = Actor(obs_dim, action_dim, args.hidden, stochastic=False).to(device) if not sac else None
-    if actor_target is not None:
-        actor_target.load_state_dict(actor.state_dict())
-    q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
-    target_entropy = -float(action_dim)
-    log_alpha = torch.tensor(float(np.log(args.alpha)), device=device, requires_grad=True)
-    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
-    policy = lambda obs: actor.deterministic(normalizer(obs.to(device)))  # noqa: E731
+    policy = learner.policy
 
     def eval_from_stages() -> dict:
         results = evaluate_from_stages(eval_envs, policy, str(demo_path), args.num_demos, args.c_max,
@@ -349,7 +454,7 @@ def main(args: Args):
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
                    goal_thresh=eval_envs.task_attr("goal_thresh"),
                    demo_transitions=len(demo_rb) if demo_rb else 0, evals=[], bc=None)
-    global_step, start_iteration, elapsed_before, num_updates = 0, 1, 0.0, 0
+    global_step, start_iteration, elapsed_before = 0, 1, 0.0
 
     if args.bc_epochs and ckpt is None:
         demo_obs, demo_actions = demos.bc_pairs()
@@ -365,30 +470,13 @@ def main(args: Args):
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
     tracker = EpisodeTracker(envs, controller, args.c_max, summary)
 
-    def networks() -> dict:
-        return dict(actor=actor.state_dict(), qf=qf.state_dict(), qf_target=qf_target.state_dict(),
-                    actor_target=actor_target.state_dict() if actor_target else None, normalizer=normalizer.state_dict(),
-                    log_alpha=log_alpha.detach().clone(), q_optimizer=q_optimizer.state_dict(),
-                    actor_optimizer=actor_optimizer.state_dict(), alpha_optimizer=alpha_optimizer.state_dict())
-
     if ckpt is not None:
-        actor.load_state_dict(ckpt["actor"])
-        qf.load_state_dict(ckpt["qf"])
-        qf_target.load_state_dict(ckpt["qf_target"])
-        if actor_target is not None:
-            actor_target.load_state_dict(ckpt["actor_target"])
-        normalizer.load_state_dict(ckpt["normalizer"])
-        with torch.no_grad():
-            log_alpha.copy_(ckpt["log_alpha"])
-        q_optimizer.load_state_dict(ckpt["q_optimizer"])
-        actor_optimizer.load_state_dict(ckpt["actor_optimizer"])
-        alpha_optimizer.load_state_dict(ckpt["alpha_optimizer"])
+        learner.load_state_dict(ckpt)
         if controller is not None:
             controller.load_state_dict(ckpt["controller"])
         if ckpt.get("buffer") is not None:
             rb.load_state_dict(ckpt["buffer"])
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
-        num_updates = ckpt["num_updates"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
         note_resume(summary, args.resume, global_step, buffer_restored=ckpt.get("buffer") is not None)
@@ -404,56 +492,10 @@ def main(args: Args):
         return elapsed_before + time.time() - start_time
 
     def checkpoint(iteration):
-        save_checkpoint(run_dir / "checkpoint.pt", **networks(),
+        save_checkpoint(run_dir / "checkpoint.pt", **learner.state_dict(),
                         controller=controller.state_dict() if controller else None, rng=rng_state(envs),
-                        global_step=global_step, iteration=iteration, elapsed=elapsed(), num_updates=num_updates,
+                        global_step=global_step, iteration=iteration, elapsed=elapsed(),
                         summary=summary, args=asdict(args), buffer=rb.state_dict() if args.save_buffer else None)
-
-    def update() -> dict:
-        """One gradient update of the critics (and, every policy_frequency updates, actor and alpha)."""
-        nonlocal num_updates
-        batch = sample_mixed(rb, demo_rb, args.batch_size, args.demo_ratio)
-        x, next_x = normalizer(batch["obs"]), normalizer(batch["next_obs"])
-        alpha = log_alpha.exp().item() if sac else 0.0
-        with torch.no_grad():
-            if sac:
-                next_action, next_log_prob = actor(next_x)
-            else:
-                next_action, next_log_prob = actor_target.deterministic(next_x), None
-            subset = torch.randperm(args.num_q, device=device)[: args.num_min_q]
-            next_q = qf_target(next_x, next_action)[subset]
-            target = critic_target(batch["rewards"], batch["terminated"], next_q, args.gamma, next_log_prob, alpha)
-        q = qf(x, batch["actions"])
-        q_loss = 0.5 * ((q - target.unsqueeze(0)) ** 2).mean(1).sum()
-        q_optimizer.zero_grad()
-        q_loss.backward()
-        q_optimizer.step()
-        stats = dict(q_loss=q_loss.item(), q_mean=q.mean().item(), target_mean=target.mean().item())
-        num_updates += 1
-        if num_updates % args.policy_frequency == 0:
-            action, log_prob = actor(x)
-            q_pi = qf(x, action)
-            if sac:
-                actor_loss = (alpha * log_prob - q_pi.mean(0)).mean()
-            else:
-                actor_loss = -q_pi[0].mean()
-            actor_optimizer.zero_grad()
-            actor_loss.backward()
-            actor_optimizer.step()
-            stats["actor_loss"] = actor_loss.item()
-            if sac and args.autotune:
-                alpha_loss = -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
-                alpha_optimizer.zero_grad()
-                alpha_loss.backward()
-                alpha_optimizer.step()
-                stats["entropy"] = -log_prob.mean().item()
-        if num_updates % args.target_period == 0:
-            with torch.no_grad():
-                pairs = [(qf, qf_target)] + ([(actor, actor_target)] if actor_target is not None else [])
-                for online, target_net in pairs:
-                    for p, tp in zip(online.parameters(), target_net.parameters()):
-                        tp.lerp_(p, args.tau)
-        return stats
 
     iteration = start_iteration - 1
     update_credit = 0.0
@@ -464,18 +506,15 @@ def main(args: Args):
                 with torch.no_grad():
                     if global_step < args.learning_starts and ckpt is None:
                         action = torch.rand((args.num_envs, action_dim), device=device) * 2 - 1
-                    elif sac:
-                        action, _ = actor(normalizer(obs))
                     else:
-                        action = (actor.deterministic(normalizer(obs))
-                                  + torch.randn((args.num_envs, action_dim), device=device) * args.exploration_noise).clamp(-1, 1)
+                        action = learner.explore(obs)
                 envs.step_async(action)
                 # Gradient updates run while the CPU env workers step (they use the transitions so far).
                 if global_step >= args.learning_starts and len(rb) >= args.batch_size:
                     update_credit += args.utd * args.num_envs
                     t0 = time.time()
                     while update_credit >= 1:
-                        stats = update()
+                        stats = learner.update(sample_mixed(rb, demo_rb, args.batch_size, args.demo_ratio))
                         update_credit -= 1
                     update_time += time.time() - t0
                 out = envs.step_wait()
@@ -497,7 +536,7 @@ def main(args: Args):
             writer.add_scalar("charts/SPS", sps, global_step)
             writer.add_scalar("charts/updates_per_second",
                               (iteration_steps * args.utd) / update_time if update_time else 0.0, global_step)
-            writer.add_scalar("charts/num_updates", num_updates, global_step)
+            writer.add_scalar("charts/num_updates", learner.num_updates, global_step)
             writer.add_scalar("replay/online_size", len(rb), global_step)
             writer.add_scalar("replay/demo_size", len(demo_rb) if demo_rb else 0, global_step)
             tracker.log(writer, global_step, period, switches)
@@ -528,7 +567,7 @@ def main(args: Args):
                 final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
                 from_stages = eval_from_stages() if args.eval_stages else None
             writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
-            summary["num_updates"] = num_updates
+            summary["num_updates"] = learner.num_updates
             end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts, final, from_stages)
     envs.close()
     eval_envs.close()

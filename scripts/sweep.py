@@ -90,24 +90,30 @@ def run_sweep(args: RunArgs) -> None:
                                                                settings=t.settings, args=t.args) for t in todo]),
                                                indent=2))
     script = str(ROOT / "scripts" / grid.script)
-    pending, skipped = {}, 0
-    ray.init(address=args.address, include_dashboard=args.dashboard, log_to_driver=False)
-    remote = ray.remote(run_trial).options(num_cpus=args.cpus_per_trial, num_gpus=args.gpus_per_trial)
+    commands = []
     for t in todo:
         run_dir = out / t.run_name
         summary = read_summary(run_dir)
         if summary is not None and not summary.get("interrupted"):
-            skipped += 1
             continue
-        exit_path(out, t.run_name).unlink(missing_ok=True)
         cmd = [sys.executable, script, *t.args, "--runs-dir", str(out), "--run-name", t.run_name]
         if (run_dir / "checkpoint.pt").is_file():
             cmd += ["--resume", str(run_dir / "checkpoint.pt")]  # a killed sweep continues where it stopped
+        commands.append((t, cmd))
+    total, done, failed = len(commands), 0, []
+    skipped = len(todo) - total
+    if not commands:  # every run finished before: no Ray needed
+        print(f"sweep {grid.name}: {len(todo)} runs, {skipped} finished before, 0 to run; folder {out}", flush=True)
+    else:
+        ray.init(address=args.address, include_dashboard=args.dashboard, log_to_driver=False)
+        print(f"sweep {grid.name}: {len(todo)} runs, {skipped} finished before, {total} to run on Ray "
+              f"({ray.cluster_resources().get('CPU', 0):.0f} CPUs, {args.cpus_per_trial:g} per run); folder {out}",
+              flush=True)
+    remote = ray.remote(run_trial).options(num_cpus=args.cpus_per_trial, num_gpus=args.gpus_per_trial)
+    pending = {}
+    for t, cmd in commands:
+        exit_path(out, t.run_name).unlink(missing_ok=True)
         pending[remote.remote(cmd, str(out / "logs" / f"{t.run_name}.log"))] = t
-    total, done, failed = len(pending), 0, []
-    print(f"sweep {grid.name}: {len(todo)} runs, {skipped} finished before, {total} to run on Ray "
-          f"({ray.cluster_resources().get('CPU', 0):.0f} CPUs, {args.cpus_per_trial:g} per run); folder {out}",
-          flush=True)
     start = time.time()
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
@@ -124,7 +130,8 @@ def run_sweep(args: RunArgs) -> None:
             note = f"FAILED (exit {rc}), log {out / 'logs' / (t.run_name + '.log')}"
         print(f"[{done + len(failed)}/{total} ended: {done} done, {len(failed)} failed, {len(pending)} running or "
               f"queued, {time.time() - start:.0f} s] {t.run_name}: {note}", flush=True)
-    ray.shutdown()
+    if commands:
+        ray.shutdown()
     if args.report:
         write_report(ReportArgs(str(out)))
     if failed:

@@ -1,3 +1,6 @@
+import contextlib
+import importlib.util
+import io
 import subprocess
 import sys
 from pathlib import Path
@@ -37,11 +40,59 @@ def assert_state_equal(env_state, demo_state, atol=1e-5):
 
 
 def run_script(*args, timeout=600):
+    """A script in its own interpreter, as a user runs it: for exit codes, signals and ManiSkill's
+    own command-line tools. Training runs go through `train`, in this process."""
     proc = subprocess.run(
         [sys.executable, *map(str, args)], cwd=ROOT, capture_output=True, text=True, timeout=timeout
     )
     assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     return proc.stdout + proc.stderr
+
+
+_SCRIPTS = {}
+
+
+def script(name):
+    """scripts/<name>.py as a module (loaded once)."""
+    if name not in _SCRIPTS:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        _SCRIPTS[name] = module
+    return _SCRIPTS[name]
+
+
+def parse(name, *argv):
+    """The Args a command line gives, parsed as the script's run_cli does."""
+    from aced_maniskill.runs import parse_cli
+
+    return parse_cli(script(name).Args, list(argv))
+
+
+def train(name, *argv) -> str:
+    """`python scripts/<name>.py ARGV` in this process (no interpreter start or torch and ManiSkill
+    imports per run); returns what it printed. Usage errors raise instead of exiting with 2."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+        script(name).main(parse(name, *argv))
+    return out.getvalue()
+
+
+def usage_error(name, *argv) -> str:
+    """The one-line message of the usage error a command line must give."""
+    from aced_maniskill.demos import DemoError
+    from aced_maniskill.errors import UsageError
+
+    with pytest.raises((UsageError, DemoError)) as info:
+        train(name, *argv)
+    message = str(info.value)
+    assert "\n" not in message.strip(), message
+    return message
+
+
+# In-process runs share this interpreter: one torch thread for all of them (the env workers have the
+# cores), so a run computes the same whatever ran before it.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
@@ -51,29 +102,71 @@ def demo_dir(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def pick_demos(demo_dir):
-    """8 PickCubeBinary demos from the generator's CLI (2 CPU workers)."""
+    """8 PickCubeBinary demos from the generator (2 CPU workers)."""
     out = demo_dir / "pick.h5"
-    log = run_script("scripts/generate_demos.py", "--env-id", "PickCubeBinary-v1", "--num-demos", 8,
-                     "--seed", 100, "--num-workers", 2, "--chunk-size", 5, "--out", out)
+    log = train("generate_demos", "--env-id", "PickCubeBinary-v1", "--num-demos", 8, "--seed", 100,
+                "--num-workers", 2, "--chunk-size", 5, "--out", out)
     return out, log
 
 
 @pytest.fixture(scope="session")
 def stack_demos(demo_dir):
     out = demo_dir / "stack.h5"
-    log = run_script("scripts/generate_demos.py", "--env-id", "StackCubeBinary-v1", "--num-demos", 4,
-                     "--seed", 200, "--num-workers", 2, "--chunk-size", 2, "--out", out)
+    log = train("generate_demos", "--env-id", "StackCubeBinary-v1", "--num-demos", 4, "--seed", 200,
+                "--num-workers", 2, "--chunk-size", 2, "--out", out)
     return out, log
 
 
 @pytest.fixture(scope="session")
 def maniskill_demos(demo_dir):
-    """Demos of ManiSkill's own PickCube-v1, StackCube-v1 and PushCube-v1, recorded by our expert
-    (pd_ee_delta_pos)."""
+    """2 demos each of ManiSkill's own PickCube-v1, StackCube-v1 and PushCube-v1, recorded by our
+    expert (pd_ee_delta_pos)."""
     out = {}
     for env_id in ("PickCube-v1", "StackCube-v1", "PushCube-v1"):
         path = demo_dir / f"{env_id}.h5"
-        run_script("scripts/generate_demos.py", "--env-id", env_id, "--num-demos", 4, "--seed", 400,
-                   "--num-workers", 2, "--chunk-size", 2, "--out", path)
+        train("generate_demos", "--env-id", env_id, "--num-demos", 2, "--seed", 400, "--num-workers", 2,
+              "--chunk-size", 1, "--out", path)
         out[env_id] = path
     return out
+
+
+# Training runs that several tests read; each test that writes next to one copies it or uses tmp_path.
+PPO_SMOKE = ["--num-envs", 2, "--num-steps", 32, "--eval-every", 2, "--eval-episodes", 1, "--final-eval-episodes", 1,
+             "--bc-epochs", 5, "--save-every", 2, "--num-eval-envs", 1]
+PPO_CURRICULUM = ["--c-max", 3, "--threshold", 0.5, "--window", 1, "--check-every-steps", 64,
+                  "--curriculum-workers", 6]
+SAC_SMOKE = ["--num-envs", 2, "--eval-episodes", 1, "--final-eval-episodes", 1, "--save-every", 2, "--num-eval-envs", 1,
+             "--batch-size", 64, "--hidden", 32, 32, "--c-max", 3]
+SAC_CURRICULUM = ["--threshold", 0.5, "--window", 1, "--check-every-steps", 128, "--curriculum-workers", 2]
+
+
+@pytest.fixture(scope="session")
+def runs_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("runs")
+
+
+@pytest.fixture(scope="session")
+def ppo_pick_run(pick_demos, runs_dir):
+    """PPO + BC + ACED on PickCubeBinary-v1 for 128 env steps (2 iterations, a checkpoint after the
+    second): the smoke test's run and the first leg of the resume tests."""
+    log = train("ppo_aced", "--demo-path", pick_demos[0], "--runs-dir", runs_dir, "--run-name", "ppo_pick", *PPO_SMOKE,
+                *PPO_CURRICULUM, "--total-timesteps", 128)
+    return runs_dir / "ppo_pick", log
+
+
+@pytest.fixture(scope="session")
+def ppo_bc_run(pick_demos, runs_dir):
+    """BC only (no RL), with a goal threshold of 5 cm and an evaluation video."""
+    args = ["--demo-path", pick_demos[0], "--runs-dir", runs_dir, "--run-name", "ppo_bc", "--total-timesteps", 0,
+            "--bc-epochs", 1, "--final-eval-episodes", 1, "--num-eval-envs", 1, "--goal-thresh", 0.05, "--capture-video"]
+    train("ppo_aced", *args)
+    return runs_dir / "ppo_bc", args
+
+
+@pytest.fixture(scope="session")
+def sac_pick_run(pick_demos, runs_dir):
+    """SAC + ACED + demo replay on PickCubeBinary-v1 for 512 env steps (4 iterations), saving its replay buffer."""
+    log = train("sac_aced", "--demo-path", pick_demos[0], "--runs-dir", runs_dir, "--run-name", "sac_pick", *SAC_SMOKE,
+                *SAC_CURRICULUM, "--steps-per-iteration", 128, "--eval-every", 2, "--learning-starts", 128,
+                "--total-timesteps", 512, "--save-buffer")
+    return runs_dir / "sac_pick", log

@@ -12,7 +12,7 @@ from mani_skill.trajectory import utils as trajectory_utils
 from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset, load_h5_data
 
 from aced_maniskill.demos import DemoError, check_state_layout, load_demos
-from conftest import GRASP_FLAG_COLUMNS, cuda, make_env, run_script
+from conftest import GRASP_FLAG_COLUMNS, cuda, make_env, run_script, train
 
 
 def sha(path):
@@ -29,8 +29,8 @@ def pick_with_failures(demo_dir):
     """Every attempt kept, failures included, so the reported rate can be checked against the file.
     A goal threshold of 3 mm makes the expert miss some goals (seeds 300-305: 4 of 6 succeed)."""
     out = demo_dir / "pick_all.h5"
-    log = run_script("scripts/generate_demos.py", "--env-id", "PickCubeBinary-v1", "--num-demos", 4,
-                     "--seed", 300, "--keep-failures", "--num-workers", 1, "--goal-thresh", 0.003, "--out", out)
+    log = train("generate_demos", "--env-id", "PickCubeBinary-v1", "--num-demos", 4,
+                "--seed", 300, "--keep-failures", "--num-workers", 1, "--goal-thresh", 0.003, "--out", out)
     return out, log
 
 
@@ -61,8 +61,8 @@ def test_demos_deterministic_given_seed(pick_demos, demo_dir):
     path, _ = pick_demos
     again = demo_dir / "pick_again.h5"
     # Another worker layout, same seed: identical demos.
-    run_script("scripts/generate_demos.py", "--env-id", "PickCubeBinary-v1", "--num-demos", 8,
-               "--seed", 100, "--num-workers", 1, "--chunk-size", 3, "--out", again)
+    train("generate_demos", "--env-id", "PickCubeBinary-v1", "--num-demos", 8, "--seed", 100, "--num-workers", 1,
+          "--chunk-size", 3, "--out", again)
     a, b = load_demos(path), load_demos(again)
     assert torch.equal(a.num_states, b.num_states)
     assert torch.equal(a.actions, b.actions) and torch.equal(a.obs, b.obs)

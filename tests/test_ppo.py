@@ -1,7 +1,4 @@
-import importlib.util
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,11 +8,9 @@ from aced_maniskill.advantages import compute_gae
 from aced_maniskill.bc import behaviour_cloning, mean_nll
 from aced_maniskill.demos import load_demos
 from aced_maniskill.vector_envs import CpuVectorEnv, env_kwargs, evaluate_from_stages
-from conftest import ROOT, run_script
+from conftest import PPO_CURRICULUM, PPO_SMOKE as SMOKE, script, train, usage_error
 
-spec = importlib.util.spec_from_file_location("ppo_aced", ROOT / "scripts" / "ppo_aced.py")
-ppo_aced = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(ppo_aced)
+ppo_aced = script("ppo_aced")
 
 
 def test_gae_by_hand_with_termination_and_truncation():
@@ -174,46 +169,32 @@ def test_evaluate_from_stages_starts_each_stage_in_its_section(pick_demos):
     torch.testing.assert_close(after, plain)  # the envs went back to the task's own resets
 
 
-SMOKE = ["--num-envs", 2, "--num-steps", 32, "--eval-every", 2, "--eval-episodes", 2, "--final-eval-episodes", 2,
-         "--bc-epochs", 5, "--save-every", 2, "--num-eval-envs", 1]
-
-
-@pytest.mark.parametrize("which", ["pick", "stack"])
-def test_smoke_run_writes_logs_checkpoint_summary_and_resumes(which, pick_demos, stack_demos, tmp_path):
-    path, _ = pick_demos if which == "pick" else stack_demos
-    env_id = "PickCubeBinary-v1" if which == "pick" else "StackCubeBinary-v1"
-    common = ["scripts/ppo_aced.py", "--env-id", env_id, "--demo-path", path, "--runs-dir", tmp_path, *SMOKE,
-              "--c-max", 3, "--threshold", 0.5, "--window", 1, "--check-every-steps", 64]
-    run_script(*common, "--total-timesteps", 256, "--run-name", "first")
-    first = tmp_path / "first"
+def test_smoke_run_writes_logs_checkpoint_summary(ppo_pick_run):
+    first, _ = ppo_pick_run
     assert list(first.glob("events.out.tfevents.*"))
     summary = json.loads((first / "summary.json").read_text())
-    assert summary["total_env_steps"] == 256 and summary["args"]["env_id"] == env_id
-    assert summary["final_eval"]["num_episodes"] == 2 and summary["bc"]["nll_after"] < summary["bc"]["nll_before"]
+    assert summary["total_env_steps"] == 128 and summary["args"]["env_id"] == "PickCubeBinary-v1"
+    assert summary["goal_thresh"] == 0.025  # the task's own, recorded
+    assert summary["final_eval"]["num_episodes"] == 1 and summary["bc"]["nll_after"] < summary["bc"]["nll_before"]
     # The rollout's log-probs and the first minibatch's agree: the ratio is exactly 1 before any update.
     assert all(v < 1e-5 for _, v in read_events(first, "losses/first_minibatch_ratio_dev"))
     ckpt = torch.load(first / "checkpoint.pt", weights_only=False)
-    assert ckpt["global_step"] == 256 and ckpt["iteration"] == 4
+    assert ckpt["global_step"] == 128 and ckpt["iteration"] == 2
 
-    log = run_script(*common, "--total-timesteps", 384, "--run-name", "second", "--resume", first / "checkpoint.pt")
-    assert "resumed" in log and "at iteration 4, step 256" in log
+
+def test_stack_smoke_run_resumes(stack_demos, tmp_path):
+    common = ["--env-id", "StackCubeBinary-v1", "--demo-path", stack_demos[0], "--runs-dir", tmp_path, *SMOKE,
+              *PPO_CURRICULUM]
+    train("ppo_aced", *common, "--total-timesteps", 128, "--run-name", "first")
+    summary = json.loads((tmp_path / "first" / "summary.json").read_text())
+    assert summary["total_env_steps"] == 128 and summary["args"]["env_id"] == "StackCubeBinary-v1"
+    assert summary["bc"]["nll_after"] < summary["bc"]["nll_before"]
+    log = train("ppo_aced", *common, "--total-timesteps", 128, "--run-name", "second",
+                "--resume", tmp_path / "first" / "checkpoint.pt")  # nothing left to train: the final evaluation
+    assert "at iteration 2, step 128" in log and "BC:" not in log
     resumed = torch.load(tmp_path / "second" / "checkpoint.pt", weights_only=False)
-    assert resumed["global_step"] == 384 and resumed["iteration"] == 6
-    assert "BC:" not in log  # the warm start is in the checkpoint, not redone
-    # The controller carried on: the first run's switches are the start of the resumed run's.
-    first_log = [tuple(s) for s in ckpt["controller"]["switch_log"]]
-    assert [tuple(s) for s in resumed["controller"]["switch_log"][: len(first_log)]] == first_log
-
-
-def test_low_threshold_moves_workers_on_in_a_training_run(pick_demos, tmp_path):
-    run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "cur",
-               *SMOKE, "--num-steps", 64, "--total-timesteps", 1024, "--threshold", 0.5, "--window", 1,
-               "--check-every-steps", 128, "--c-max", 3, "--curriculum-workers", 2, "--bc-epochs", 300)
-    summary = json.loads((tmp_path / "cur" / "summary.json").read_text())
-    moves = {(s["old"], s["new"]) for s in summary["switches"]}
-    assert (1, 2) in moves
-    # The workers reset from the stages pushed to them: episodes reported starting in stage 2.
-    assert {"1", "2"} <= set(summary["episodes_per_stage"])
+    assert resumed["global_step"] == 128 and resumed["iteration"] == 2
+    assert json.loads((tmp_path / "second" / "summary.json").read_text())["resumed_from"][0]["step"] == 128
 
 
 def test_tracker_moves_workers_through_every_stage_with_a_policy_that_succeeds(pick_demos):
@@ -258,46 +239,6 @@ def test_tracker_moves_workers_through_every_stage_with_a_policy_that_succeeds(p
     assert {"1", "2", "3"} <= set(summary["episodes_per_stage"]) and "all_normal" in summary["milestones"]
 
 
-def test_bc_only_and_evaluate_checkpoint(pick_demos, tmp_path):
-    run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "bc",
-               *SMOKE, "--total-timesteps", 0)
-    summary = json.loads((tmp_path / "bc" / "summary.json").read_text())
-    assert summary["total_env_steps"] == 0 and summary["bc"] is not None
-    run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "ev",
-               "--num-eval-envs", 1, "--final-eval-episodes", 2, "--evaluate", "--checkpoint", tmp_path / "bc" / "checkpoint.pt",
-               "--eval-stages", "--c-max", 3)
-    result = json.loads((tmp_path / "ev" / "eval.json").read_text())
-    assert result["num_episodes"] == 2 and result["success_rate"] in (0.0, 0.5, 1.0)
-    assert sorted(result["from_stages"]) == ["1", "2", "3"]
-    assert all(r["num_episodes"] == 2 for r in result["from_stages"].values())
-
-
-def test_capture_video_saves_evaluation_mp4(pick_demos, tmp_path):
-    run_script("scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "vid",
-               "--total-timesteps", 0, "--bc-epochs", 1, "--final-eval-episodes", 1, "--num-eval-envs", 1,
-               "--capture-video")
-    videos = list((tmp_path / "vid" / "videos").glob("*.mp4"))
-    assert videos and all(v.stat().st_size > 1000 for v in videos)
-
-
-def test_env_rng_state_restores_the_next_unseeded_starts():
-    kwargs = env_kwargs("pd_ee_delta_pos")
-    a = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=kwargs, autoreset=False)
-    b = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=kwargs, autoreset=False)
-    try:
-        first = a.reset(seed=[3, 4])
-        a.reset()
-        state = a.episode_rng_state()
-        expected = a.reset()
-        b.reset(seed=[90, 91])
-        b.set_episode_rng_state(state)
-        got = b.reset()
-    finally:
-        a.close(), b.close()
-    torch.testing.assert_close(got, expected)
-    assert not torch.allclose(expected, first)
-
-
 def read_events(run_dir, tag):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -306,39 +247,40 @@ def read_events(run_dir, tag):
     return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
 
 
-def test_resume_continues_the_uninterrupted_run(pick_demos, tmp_path):
-    common = ["scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE,
-              "--c-max", 3, "--threshold", 0.5, "--window", 1, "--check-every-steps", 64, "--curriculum-workers", 6]
-    run_script(*common, "--total-timesteps", 512, "--run-name", "straight")
-    run_script(*common, "--total-timesteps", 256, "--run-name", "half")
-    log = run_script(*common, "--total-timesteps", 512, "--run-name", "rest", "--resume", tmp_path / "half" / "checkpoint.pt")
-    straight, half, rest = (torch.load(tmp_path / n / "checkpoint.pt", weights_only=False) for n in ("straight", "half", "rest"))
-    assert rest["global_step"] == straight["global_step"] == 512 and rest["iteration"] == straight["iteration"] == 8
+def test_resume_continues_counters_rng_streams_and_curriculum(ppo_pick_run, pick_demos, tmp_path):
+    """A run resumed at 128 env steps and one run straight to 256 end on the same counters and RNG
+    state, the resumed one's curriculum carrying on from its checkpoint. (Their weights differ: the
+    resumed run starts fresh episodes where the straight one was mid-episode.)"""
+    half_dir, _ = ppo_pick_run
+    common = ["--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE, *PPO_CURRICULUM]
+    train("ppo_aced", *common, "--total-timesteps", 256, "--run-name", "straight")
+    log = train("ppo_aced", *common, "--total-timesteps", 256, "--run-name", "rest",
+                "--resume", half_dir / "checkpoint.pt")
+    assert "resumed" in log and "at iteration 2, step 128" in log and "BC:" not in log  # the warm start is restored
+    straight, half, rest = (torch.load(d / "checkpoint.pt", weights_only=False)
+                            for d in (tmp_path / "straight", half_dir, tmp_path / "rest"))
+    assert rest["global_step"] == straight["global_step"] == 256 and rest["iteration"] == straight["iteration"] == 4
     # The training process's RNG streams continue exactly: sampling draws the same amount every
-    # iteration, so after 4 + 4 iterations the state is that of 8 straight ones.
+    # iteration, so after 2 + 2 iterations the state is that of 4 straight ones.
     assert torch.equal(rest["rng"]["torch"], straight["rng"]["torch"])
     assert not torch.equal(half["rng"]["torch"], straight["rng"]["torch"])
-    assert rest["controller"]["iteration"] == straight["controller"]["iteration"] == 8
+    assert rest["controller"]["iteration"] == straight["controller"]["iteration"] == 4
     assert rest["controller"]["switch_log"][: len(half["controller"]["switch_log"])] == half["controller"]["switch_log"]
-    # The env workers' RNGs were restored and moved on: the resumed run's first episodes are new ones.
-    assert "resumed" in log
     summary = json.loads((tmp_path / "rest" / "summary.json").read_text())
-    assert summary["resumed_from"][0]["step"] == 256 and summary["args"]["curriculum_workers"] == 6
+    assert summary["resumed_from"][0]["step"] == 128 and summary["args"]["curriculum_workers"] == 6
     assert summary["args"]["threshold"] == 0.5
 
 
-def test_resumed_run_refuses_changed_settings(pick_demos, tmp_path):
-    common = ["scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE]
-    run_script(*common, "--total-timesteps", 64, "--run-name", "a", "--bc-epochs", 1)
-    cmd = [*common, "--run-name", "b", "--num-envs", 3, "--resume", tmp_path / "a" / "checkpoint.pt"]
-    proc = subprocess.run([sys.executable, *map(str, cmd)], cwd=ROOT, capture_output=True, text=True)
-    assert proc.returncode == 2 and "--num-envs 3 differs from the checkpoint's 2" in proc.stderr
-    assert "Traceback" not in proc.stderr
+def test_resumed_run_refuses_changed_settings(ppo_pick_run, tmp_path):
+    err = usage_error("ppo_aced", "--runs-dir", tmp_path, "--run-name", "b", "--num-envs", 3,
+                      "--resume", ppo_pick_run[0] / "checkpoint.pt")
+    assert "--num-envs 3 differs from the checkpoint's 2" in err
+    assert not any(tmp_path.iterdir())
 
 
 def test_plain_ppo_reads_no_demos_and_normalises_by_its_own_rollouts(tmp_path):
-    run_script("scripts/ppo_aced.py", "--no-bc", "--no-aced", "--demo-path", tmp_path / "missing.h5",
-               "--runs-dir", tmp_path, "--run-name", "plain", *SMOKE, "--total-timesteps", 128)
+    train("ppo_aced", "--no-bc", "--no-aced", "--demo-path", tmp_path / "missing.h5",
+          "--runs-dir", tmp_path, "--run-name", "plain", *SMOKE, "--total-timesteps", 128)
     summary = json.loads((tmp_path / "plain" / "summary.json").read_text())
     assert summary["obs_normalization"] == "running" and summary["num_demos"] == 0 and summary["demo_path"] is None
     assert summary["episodes_per_stage"].keys() <= {"0"}
@@ -364,8 +306,8 @@ def test_converged_at_needs_two_evaluations_in_a_row_and_every_worker_normal():
 
 @pytest.mark.parametrize("variant", ["--no-aced", "--no-bc"])
 def test_variants_use_what_they_say(variant, pick_demos, tmp_path):
-    run_script("scripts/ppo_aced.py", variant, "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "v",
-               *SMOKE, "--total-timesteps", 128, "--curriculum-workers", 2)
+    train("ppo_aced", variant, "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "v",
+          *SMOKE, "--total-timesteps", 128, "--curriculum-workers", 2)
     summary = json.loads((tmp_path / "v" / "summary.json").read_text())
     if variant == "--no-aced":  # BC + RL: BC ran, every episode is a normal one, no curriculum at all
         assert summary["bc"] is not None and set(summary["episodes_per_stage"]) <= {"0"}
@@ -393,16 +335,15 @@ def test_obs_normalizer_running_statistics_match_numpy():
     np.testing.assert_allclose(fixed.mean.numpy(), data.mean(0), rtol=1e-5)
 
 
-def test_resume_restores_weights_optimizer_rng_and_controller(pick_demos, tmp_path):
-    common = ["scripts/ppo_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE,
-              "--total-timesteps", 128, "--curriculum-workers", 4]
-    run_script(*common, "--run-name", "a")
-    run_script(*common, "--run-name", "b", "--resume", tmp_path / "a" / "checkpoint.pt")  # nothing left to train
-    a, b = (torch.load(tmp_path / n / "checkpoint.pt", weights_only=False) for n in "ab")
+def test_resume_restores_weights_optimizer_rng_and_controller(ppo_pick_run, pick_demos, tmp_path):
+    a_dir, _ = ppo_pick_run
+    train("ppo_aced", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE, *PPO_CURRICULUM,
+          "--total-timesteps", 128, "--run-name", "b", "--resume", a_dir / "checkpoint.pt")  # nothing left to train
+    a, b = (torch.load(d / "checkpoint.pt", weights_only=False) for d in (a_dir, tmp_path / "b"))
     assert a["agent"].keys() == b["agent"].keys()
     assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
     state_a, state_b = a["optimizer"]["state"], b["optimizer"]["state"]
-    assert state_a.keys() == state_b.keys() and all(
+    assert state_a and state_a.keys() == state_b.keys() and all(
         torch.equal(state_a[i][k], state_b[i][k]) for i in state_a for k in state_a[i])
     assert a["controller"] == b["controller"] and torch.equal(a["rng"]["torch"], b["rng"]["torch"])
     assert a["rng"]["numpy"][1].tolist() == b["rng"]["numpy"][1].tolist()

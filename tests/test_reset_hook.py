@@ -6,7 +6,7 @@ from scipy import stats
 
 import aced_maniskill.reset_hook as reset_hook
 from aced_maniskill.demos import DemoError, load_demos
-from aced_maniskill.vector_envs import CpuEnvFactory, env_kwargs
+from aced_maniskill.vector_envs import CpuEnvFactory, env_kwargs, worker_context
 from conftest import assert_state_equal, cuda, leaves, make_env
 
 C_MAX = 5
@@ -61,6 +61,20 @@ def test_env_resets_sample_sections_as_algorithm_2(pick_env, pick_demos):
             assert section_of(i, n) == stage and i < n - 1
             picks.append(d)
     assert stats.chisquare(np.bincount(picks, minlength=demos.num_demos)).pvalue > 1e-3
+
+
+def test_curriculum_starts_come_from_the_episode_rng_not_torch(pick_env, monkeypatch):
+    from test_tasks import reseed_torch_at_every_reset
+
+    reseed_torch_at_every_reset(monkeypatch)
+    base = pick_env.unwrapped
+    base.set_curriculum_stages(2)
+    pick_env.reset(seed=21)
+    drawn = [int(x) for x in base.last_demo_starts[1:]]
+    pick_env.reset(seed=21)
+    assert drawn == [int(x) for x in base.last_demo_starts[1:]]
+    pick_env.reset(seed=22)
+    assert drawn != [int(x) for x in base.last_demo_starts[1:]]
 
 
 def test_unseeded_resets_vary(pick_env):
@@ -178,7 +192,7 @@ def test_clear_errors(pick_demos, stack_demos):
 
 def test_cpu_vector_env_stages_pushed_per_worker_and_partial_reset(pick_demos):
     envs = AsyncVectorEnv([CpuEnvFactory("PickCubeBinary-v1", i, env_kwargs("pd_ee_delta_pos")) for i in range(2)],
-                          context="spawn")
+                          context=worker_context())
     try:
         envs.reset(seed=0)
         envs.call("load_curriculum_demos", str(pick_demos[0]), None, C_MAX)
@@ -195,6 +209,28 @@ def test_cpu_vector_env_stages_pushed_per_worker_and_partial_reset(pick_demos):
         envs.close()
 
 
+def test_maniskill_private_attributes_the_hook_relies_on(pick_env):
+    """The hook uses private ManiSkill attributes; an upgrade that renames or reshapes them must fail
+    here, by name, not somewhere inside a training run."""
+    base = pick_env.unwrapped
+    scene = base.scene
+    assert hasattr(scene, "_reset_mask"), (
+        "ManiSkillScene._reset_mask is gone: reset_hook.DemoResetMixin._initialize_episode narrows it to the "
+        "normally reset envs of a mixed batch; adapt it to the new ManiSkill")
+    assert scene._reset_mask.dtype == torch.bool and scene._reset_mask.shape == (base.num_envs,), (
+        f"ManiSkillScene._reset_mask is now {scene._reset_mask.dtype} {tuple(scene._reset_mask.shape)}, "
+        f"not a bool mask over the {base.num_envs} envs the hook narrows")
+    for name in ("_main_seed", "_episode_seed", "_batched_main_rng", "_batched_episode_rng"):
+        assert hasattr(base, name), (f"BaseEnv.{name} is gone: DemoResetMixin.episode_rng (checkpoints) and the "
+                                     f"hook's per-env draws use it; adapt them to the new ManiSkill")
+    assert hasattr(base._batched_episode_rng, "rngs") and len(base._batched_episode_rng.rngs) == base.num_envs
+
+
+# The mixed-stage branch of the hook (one reset in which some envs start normally and some from demos,
+# with ManiSkill's reset mask narrowed to the normal ones) needs several envs in one scene. ManiSkill's
+# CPU sim holds exactly one env per scene (num_envs > 1 raises "Cannot set the sim backend to 'cpu' and
+# have multiple environments"), so on the CPU only the GPU test below reaches that branch; the CPU
+# path covers single-env resets in either stage and the partial resets of AsyncVectorEnv workers.
 @cuda
 def test_gpu_batched_curriculum_reset(pick_demos):
     demos = load_demos(pick_demos[0], device="cuda")

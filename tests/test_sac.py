@@ -1,4 +1,4 @@
-import importlib.util
+import copy
 import json
 
 import numpy as np
@@ -8,11 +8,9 @@ from scipy import stats
 
 from aced_maniskill.demos import load_demos
 from aced_maniskill.replay import ReplayBuffer, sample_mixed
-from conftest import ROOT, cuda, run_script
+from conftest import SAC_CURRICULUM, SAC_SMOKE as SMOKE, cuda, parse, script, train, usage_error
 
-spec = importlib.util.spec_from_file_location("sac_aced", ROOT / "scripts" / "sac_aced.py")
-sac_aced = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(sac_aced)
+sac_aced = script("sac_aced")
 
 
 def transitions(n, start=0, obs_dim=3):
@@ -106,51 +104,102 @@ def test_q_ensemble_members_are_independent():
     assert grads[2].abs().sum() > 0 and grads[[0, 1, 3]].abs().sum() == 0
 
 
-SMOKE = ["--num-envs", 2, "--steps-per-iteration", 256, "--eval-every", 2, "--eval-episodes", 2,
-         "--final-eval-episodes", 2, "--save-every", 2, "--num-eval-envs", 1, "--learning-starts", 256,
-         "--batch-size", 64, "--hidden", 32, 32, "--c-max", 3]
-
-
-@pytest.mark.parametrize("algo,which", [("sac", "pick"), ("ddpg", "pick"), ("sac", "stack"), ("ddpg", "stack")])
-def test_smoke_run_writes_logs_checkpoint_summary(algo, which, pick_demos, stack_demos, tmp_path):
-    path = (pick_demos if which == "pick" else stack_demos)[0]
-    env_id = "PickCubeBinary-v1" if which == "pick" else "StackCubeBinary-v1"
-    run_script("scripts/sac_aced.py", "--algo", algo, "--env-id", env_id, "--demo-path", path, "--runs-dir", tmp_path,
-               "--run-name", "run", *SMOKE, "--total-timesteps", 1024)
-    run = tmp_path / "run"
+def check_smoke_run(run, algo, total, learning_starts):
+    """Updates at UTD 0.5 after the random steps, two in-training evaluations."""
     assert list(run.glob("events.out.tfevents.*"))
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["total_env_steps"] == 1024 and summary["algo"] == algo and summary["num_updates"] == (1024 - 256) // 2
+    assert summary["total_env_steps"] == total and summary["algo"] == algo
+    assert summary["num_updates"] == (total - learning_starts) // 2
     assert summary["demo_transitions"] > 0 and len(summary["evals"]) == 2
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert ckpt["global_step"] == 1024 and (ckpt["actor_target"] is None) == (algo == "sac")
-    if which == "stack":
+    assert ckpt["global_step"] == total and (ckpt["actor_target"] is None) == (algo == "sac")
+
+
+def test_smoke_run_writes_logs_checkpoint_summary(sac_pick_run):
+    check_smoke_run(sac_pick_run[0], "sac", 512, 128)
+
+
+@pytest.mark.parametrize("algo,which", [("ddpg", "pick"), ("sac", "stack"), ("ddpg", "stack")])
+def test_smoke_runs_of_each_algorithm_and_task(algo, which, pick_demos, stack_demos, tmp_path):
+    path = (pick_demos if which == "pick" else stack_demos)[0]
+    env_id = "PickCubeBinary-v1" if which == "pick" else "StackCubeBinary-v1"
+    train("sac_aced", "--algo", algo, "--env-id", env_id, "--demo-path", path, "--runs-dir", tmp_path,
+          "--run-name", "run", *SMOKE, "--steps-per-iteration", 128, "--eval-every", 1, "--learning-starts", 128,
+          "--total-timesteps", 256)
+    run = tmp_path / "run"
+    check_smoke_run(run, algo, 256, 128)
+    if (algo, which) == ("sac", "stack"):
         # --evaluate rebuilds the policy from the checkpoint's settings (algo, env, --hidden 32 32) and
         # starts --eval-stages from its demos and C_max 3, none of it repeated on the command line.
-        log = run_script("scripts/sac_aced.py", "--checkpoint", run / "checkpoint.pt", "--evaluate", "--eval-stages",
-                         "--runs-dir", tmp_path, "--run-name", "ev", "--final-eval-episodes", 1, "--num-eval-envs", 1)
+        log = train("sac_aced", "--checkpoint", run / "checkpoint.pt", "--evaluate", "--eval-stages",
+                    "--runs-dir", tmp_path, "--run-name", "ev", "--final-eval-episodes", 1, "--num-eval-envs", 1)
         result = json.loads((tmp_path / "ev" / "eval.json").read_text())
-        assert result["global_step"] == 1024 and result["num_episodes"] == 1
+        assert result["global_step"] == 256 and result["num_episodes"] == 1
         assert sorted(result["from_stages"]) == ["1", "2", "3"] and "generating the default demos" not in log
 
 
-def test_resume_continues_at_the_same_step_stages_and_buffer(pick_demos, tmp_path):
-    common = ["scripts/sac_aced.py", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE,
-              "--threshold", 0.5, "--window", 1, "--check-every-steps", 256, "--curriculum-workers", 2]
-    run_script(*common, "--total-timesteps", 1024, "--run-name", "first", "--save-buffer")
-    first = torch.load(tmp_path / "first" / "checkpoint.pt", weights_only=False)
-    log = run_script(*common, "--total-timesteps", 1536, "--run-name", "second", "--resume", tmp_path / "first" / "checkpoint.pt")
-    assert "at iteration 4, step 1024, replay 1024 transitions" in log
+def test_resume_continues_at_the_same_step_stages_and_buffer(sac_pick_run, pick_demos, tmp_path):
+    first_dir, _ = sac_pick_run
+    first = torch.load(first_dir / "checkpoint.pt", weights_only=False)
+    log = train("sac_aced", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE, *SAC_CURRICULUM,
+                "--steps-per-iteration", 128, "--eval-every", 2, "--learning-starts", 128, "--total-timesteps", 768, "--run-name", "second", "--resume", first_dir / "checkpoint.pt")
+    assert "at iteration 4, step 512, replay 512 transitions" in log
     second = torch.load(tmp_path / "second" / "checkpoint.pt", weights_only=False)
     # --save-buffer carried over from the checkpoint without being repeated.
-    assert second["global_step"] == 1536 and second["buffer"]["size"] == 1536
-    # The buffer carried over: its first 1024 transitions are the first run's.
-    assert torch.equal(second["buffer"]["data"]["obs"][:1024], first["buffer"]["data"]["obs"])
+    assert second["global_step"] == 768 and second["buffer"]["size"] == 768
+    # The buffer carried over: its first 512 transitions are the first run's.
+    assert torch.equal(second["buffer"]["data"]["obs"][:512], first["buffer"]["data"]["obs"])
+    # The optimisers carried on: Adam's step counts are the first leg's plus the second's updates.
+    for name in ("q_optimizer", "actor_optimizer", "alpha_optimizer"):
+        steps = [float(s["step"]) for s in second[name]["state"].values()]
+        assert steps and all(n == first["num_updates"] + 128 for n in steps), (name, steps)
     log_first = first["controller"]["switch_log"]
     assert second["controller"]["switch_log"][: len(log_first)] == log_first
-    assert second["num_updates"] == first["num_updates"] + 256
+    assert second["num_updates"] == first["num_updates"] + 128
     # The first leg's final evaluation survives in the record of the resume.
     first_summary = first["summary"]
     summary = json.loads((tmp_path / "second" / "summary.json").read_text())
     assert summary["resumed_from"][0]["final_eval"] == first_summary["final_eval"]
-    assert summary["total_env_steps"] == 1536 and summary["final_eval"]["num_episodes"] == first_summary["final_eval"]["num_episodes"]
+    assert summary["total_env_steps"] == 768 and summary["final_eval"]["num_episodes"] == first_summary["final_eval"]["num_episodes"]
+
+
+def test_learner_state_round_trip_continues_identically():
+    """Networks, targets, normaliser, temperature, optimisers and the update count all survive a
+    checkpoint: a learner rebuilt from one makes exactly the updates the original makes."""
+    args = sac_aced.Args(hidden=(16, 16), **{k: v for k, v in sac_aced.ALGO_DEFAULTS["sac"].items() if k != "hidden"})
+    args.num_min_q = 2
+    gen = torch.Generator().manual_seed(0)
+    batches = [dict(obs=torch.randn(32, 3, generator=gen), actions=torch.rand(32, 2, generator=gen) * 2 - 1,
+                    rewards=torch.rand(32, generator=gen), next_obs=torch.randn(32, 3, generator=gen),
+                    terminated=torch.rand(32, generator=gen) < 0.3) for _ in range(6)]
+    a = sac_aced.Learner(3, 2, args, torch.device("cpu"))
+    a.normalizer.fit(torch.randn(100, 3, generator=gen))
+    for batch in batches[:3]:
+        a.update(batch)
+    saved = copy.deepcopy(a.state_dict())  # as torch.save would: the live tensors move on with `a`
+    b = sac_aced.Learner(3, 2, args, torch.device("cpu"))
+    b.load_state_dict(saved)
+    torch.manual_seed(5)
+    stats_a = [a.update(batch) for batch in batches[3:]]
+    torch.manual_seed(5)
+    stats_b = [b.update(batch) for batch in batches[3:]]
+    assert stats_a == stats_b and a.num_updates == b.num_updates == 6
+    for key, value in a.state_dict().items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, b.state_dict()[key]), key
+    assert all(torch.equal(x, y) for x, y in zip(a.actor.parameters(), b.actor.parameters()))
+
+
+def test_resume_flags_given_at_their_default_still_count(sac_pick_run):
+    """The command line of a resume is parsed against the checkpoint's settings: --no-save-buffer
+    switches off the buffer saving the checkpoint's run had on, though False is the flag's default;
+    not given, the checkpoint's setting stays; a training flag repeated at the checkpoint's value is
+    accepted, at another refused."""
+    from aced_maniskill.runs import settings_from_checkpoint
+
+    ckpt = sac_pick_run[0] / "checkpoint.pt"
+    off, _ = settings_from_checkpoint(parse("sac_aced", "--resume", ckpt, "--no-save-buffer"), keys=("actor",))
+    kept, _ = settings_from_checkpoint(parse("sac_aced", "--resume", ckpt, "--num-envs", 2), keys=("actor",))
+    assert off.save_buffer is False and kept.save_buffer is True and kept.total_timesteps == 512
+    assert kept.hidden == (32, 32) and kept.c_max == 3 and kept.run_name is None  # a fresh folder unless named
+    assert "--num-envs 3 differs from the checkpoint's 2" in usage_error("sac_aced", "--resume", ckpt, "--num-envs", 3)

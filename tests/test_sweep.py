@@ -4,7 +4,7 @@ import math
 import pytest
 
 from aced_maniskill.sweeps import aggregate, flags, load_grid, mean_ci, mean_milestones, trials
-from conftest import run_script
+from conftest import ROOT, run_script, script
 
 
 def test_grid_expands_axes_variants_and_seeds():
@@ -43,31 +43,30 @@ def test_curve_milestones_average_over_the_seeds_that_reached_them():
     assert m == {"all_at_least_stage_2": (15360.0, 2), "all_normal": (51200.0, 1)}
 
 
-def test_smoke_sweep_on_local_ray_reruns_skip_and_failures_are_reported(pick_demos, tmp_path):
+def test_smoke_sweep_on_local_ray_reports_failures_and_reruns_skip(pick_demos, tmp_path):
+    """One Ray start: the smoke grid with a cell that cannot run (999 demos from a file of 8). It fails
+    with its log, the other cell still finishes, and a rerun skips what finished without starting Ray."""
+    smoke = (ROOT / "scripts" / "grids" / "smoke.toml").read_text()
+    assert "num-demos = [5, 8]" in smoke
+    grid = tmp_path / "smoke_bad.toml"
+    grid.write_text(smoke.replace("num-demos = [5, 8]", "num-demos = [5, 999]"))
     out = tmp_path / "sweep"
-    common = ["scripts/sweep.py", "run", "--grid", "smoke", "--seeds", 0, 1, "--out", out,
-              "--set", f"demo-path={pick_demos[0]}"]
-    log = run_script(*common, timeout=1200)
-    assert "4 runs, 0 finished before, 4 to run" in log and "4 done, 0 failed" in log
-    for cell in ("num-demos=5", "num-demos=8"):
-        for seed in (0, 1):
-            summary = json.loads((out / f"{cell}__seed{seed}" / "summary.json").read_text())
-            assert summary["args"]["seed"] == seed and summary["num_demos"] == int(cell[-1])
+    log = run_script("scripts/sweep.py", "run", "--grid", grid, "--seeds", 0, "--out", out,
+                     "--set", f"demo-path={pick_demos[0]}", timeout=900)
+    assert "2 runs, 0 finished before, 2 to run" in log and "1 done, 1 failed" in log
+    assert "num-demos=999__seed0: FAILED (exit 2)" in log
+    assert "asked for 999 demos" in (out / "logs" / "num-demos=999__seed0.log").read_text()
+    summary = json.loads((out / "num-demos=5__seed0" / "summary.json").read_text())
+    assert summary["args"]["seed"] == 0 and summary["num_demos"] == 5 and summary["total_env_steps"] == 128
     for name in ("results.csv", "results.md", "convergence.png", "curves.png"):
         assert (out / name).stat().st_size > 0
-    assert "| num-demos=5 | 2 | 0/2 |" in (out / "results.md").read_text()
-    again = run_script(*common, timeout=600)
-    assert "4 finished before, 0 to run" in again
+    report = (out / "results.md").read_text()
+    assert "| num-demos=5 | 1 | 0/1 |" in report and "| num-demos=999 | 1 | 0/0 | – | – | 1 | 0 |" in report
 
-    # A grid with a cell that cannot run: it fails with its log, the other cell still finishes.
-    grid = tmp_path / "bad.toml"
-    grid.write_text('script = "ppo_aced.py"\n[fixed]\nnum-envs = 2\nnum-steps = 32\ntotal-timesteps = 64\n'
-                    'bc-epochs = 1\nfinal-eval-episodes = 1\nnum-eval-envs = 1\n'
-                    f'demo-path = "{pick_demos[0]}"\n[axes]\nnum-demos = [5, 999]\n')
-    log = run_script("scripts/sweep.py", "run", "--grid", grid, "--seeds", 0, "--out", tmp_path / "bad", timeout=600)
-    assert "1 done, 1 failed" in log and "num-demos=999__seed0: FAILED (exit 2)" in log
-    assert "asked for 999 demos" in (tmp_path / "bad" / "logs" / "num-demos=999__seed0.log").read_text()
-    assert "| num-demos=999 | 1 | 0/0 | – | – | 1 | 0 |" in (tmp_path / "bad" / "results.md").read_text()
+    grid.write_text(smoke.replace("num-demos = [5, 8]", "num-demos = [5]"))
+    again = run_script("scripts/sweep.py", "run", "--grid", grid, "--seeds", 0, "--out", out, "--no-report",
+                       "--set", f"demo-path={pick_demos[0]}", timeout=300)
+    assert "1 runs, 1 finished before, 0 to run" in again and "Ray" not in again
 
 
 def test_report_tells_failed_runs_from_queued_or_running_ones(tmp_path):
@@ -77,5 +76,5 @@ def test_report_tells_failed_runs_from_queued_or_running_ones(tmp_path):
     (tmp_path / "sweep.json").write_text(json.dumps(dict(runs=runs)))
     (tmp_path / "logs").mkdir()
     (tmp_path / "logs" / "num-demos=5__seed0.exit").write_text("2\n")
-    run_script("scripts/sweep.py", "report", tmp_path, timeout=300)
+    script("sweep").write_report(script("sweep").ReportArgs(str(tmp_path)))
     assert "| num-demos=5 | 2 | 0/0 | – | – | 1 | 1 |" in (tmp_path / "results.md").read_text()

@@ -4,6 +4,7 @@ import sapien
 import torch
 
 from mani_skill.utils.registration import REGISTERED_ENVS
+from mani_skill.utils.structs.pose import Pose
 
 from conftest import TASKS, cuda, make_env
 
@@ -48,12 +49,20 @@ def test_registered_made_reset_stepped(env_id):
     env.close()
 
 
-@pytest.mark.parametrize("env_id", TASKS)
-def test_other_control_mode_selectable(env_id):
-    env = make_env(env_id, control_mode="pd_joint_delta_pos")
-    env.reset(seed=0)
-    assert env.action_space.shape == (8,)
-    env.step(env.action_space.sample())
+@pytest.mark.parametrize("control_mode", ["pd_joint_delta_pos", "pd_ee_target_delta_pos"])
+def test_success_reward_and_termination_under_other_control_modes(control_mode):
+    """The tasks' binary reward and success termination do not depend on the control mode."""
+    env = make_env("PickCubeBinary-v1", control_mode=control_mode)
+    base = env.unwrapped
+    env.reset(seed=2)
+    goal = np.array([0.05, -0.03, H])
+    place(base.goal_site, goal)
+    place(base.cube, goal + [0.01, 0, 0])
+    _, reward, terminated, _, info = env.step(torch.zeros(env.action_space.shape))
+    assert bool(info["success"]) and float(reward) == 1.0 and bool(terminated)
+    place(base.cube, goal + [base.goal_thresh + 0.002, 0, 0])
+    _, reward, terminated, _, info = env.step(torch.zeros(env.action_space.shape))
+    assert not bool(info["success"]) and float(reward) == 0.0 and not bool(terminated)
     env.close()
 
 
@@ -236,33 +245,44 @@ def test_dense_reward_modes(env_id, reward_mode):
 
 
 @cuda
-@pytest.mark.parametrize("env_id", TASKS)
-def test_gpu_sim_batched(env_id):
-    env = make_env(env_id, num_envs=16, sim_backend="gpu")
+def test_gpu_sim_batched_success_is_per_env():
+    """On the GPU sim, success, reward and termination are computed per env: a cube put on its goal in
+    some envs succeeds there and nowhere else."""
+    env = make_env("PickCubeBinary-v1", num_envs=16, sim_backend="gpu")
+    base = env.unwrapped
     obs, _ = env.reset(seed=0)
-    assert obs.shape == (16, OBS_DIMS[env_id]) and obs.is_cuda
-    for _ in range(3):
-        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
-    assert reward.shape == (16,) and set(reward.unique().tolist()) <= {0.0, 1.0}
+    assert obs.shape == (16, OBS_DIMS["PickCubeBinary-v1"]) and obs.is_cuda
+    solved = torch.zeros(16, dtype=torch.bool, device=obs.device)
+    solved[[1, 4, 9]] = True
+    pose = base.cube.pose.raw_pose.clone()
+    pose[solved, :3] = base.goal_site.pose.p[solved]
+    base.cube.set_pose(Pose.create(pose))
+    _, reward, terminated, truncated, info = env.step(torch.zeros((16, 4), device=obs.device))
+    assert torch.equal(info["success"], solved) and torch.equal(terminated, solved)
+    assert torch.equal(reward, solved.float())
     env.close()
+
+
+def reseed_torch_at_every_reset(monkeypatch):
+    """ManiSkill seeds torch's global RNG once per reset from the first env's seed (on the GPU sim, the
+    batch's), so a start drawn with any torch random function would depend on the batch. Replacing that
+    seed by a new one at every reset shows such a draw on one CPU env: two resets with the same seed differ."""
+    real_seed = torch.manual_seed
+    fresh = iter(range(10_000, 20_000))
+    monkeypatch.setattr(torch, "manual_seed", lambda seed: real_seed(next(fresh)))
 
 
 @pytest.mark.parametrize("env_id", TASKS)
 def test_starts_come_from_each_envs_episode_rng_not_torch(env_id, monkeypatch):
-    """On the GPU sim ManiSkill seeds torch once per reset with the first env's seed, so a task
-    that drew with torch would make an env's start depend on its batch; ours draw per env."""
+    """The tasks draw their starts from each env's own episode RNG (the hook's curriculum starts are
+    checked the same way in test_reset_hook.py)."""
+    reseed_torch_at_every_reset(monkeypatch)
     env = make_env(env_id)
     first, _ = env.reset(seed=11)
-
-    def no_torch_rng(*args, **kwargs):
-        raise AssertionError("the task drew from torch's global RNG")
-
-    for name in ("rand", "randn", "randint", "rand_like", "randperm"):
-        monkeypatch.setattr(torch, name, no_torch_rng)
     again, _ = env.reset(seed=11)
     other, _ = env.reset(seed=12)
     env.close()
-    torch.testing.assert_close(again, first)
+    torch.testing.assert_close(again, first, atol=0, rtol=0)
     assert not torch.allclose(other, first)
 
 
