@@ -9,6 +9,7 @@ import torch
 from aced_maniskill.demo_generation import default_demo_path, generate_demos
 from aced_maniskill.demos import DemoSet, load_demos
 from aced_maniskill.errors import UsageError
+from aced_maniskill.forward_curriculum import ForwardCurriculum, pool_seeds
 
 # The paper's per-task settings (Appendix A): PPO clip, Adam lr, gradient clipping, threshold phi.
 TASK_DEFAULTS = {
@@ -75,3 +76,20 @@ def load_run_demos(args, needed: bool, device, c_max: Optional[int]) -> tuple[Op
     demos = load_demos(demo_path, env_id=args.env_id, control_mode=args.control_mode, obs_mode="state",
                        num_demos=args.num_demos, min_states=c_max + 1 if c_max else None, device=device)
     return demo_path, demos
+
+
+def forward_curriculum(args) -> Optional[ForwardCurriculum]:
+    """The run's forward curriculum (None without --forward-curriculum). Its pool must be disjoint from
+    every evaluation seed: the final and per-stage evaluations' and the in-training ones'."""
+    if not args.forward_curriculum or args.evaluate:
+        return None
+    from aced_maniskill.runs import TRAIN_EVAL_SEED_OFFSET
+
+    reserved = [range(args.eval_seed, args.eval_seed + args.final_eval_episodes),
+                range(args.eval_seed + TRAIN_EVAL_SEED_OFFSET, args.eval_seed + TRAIN_EVAL_SEED_OFFSET + args.eval_episodes)]
+    try:
+        pool = pool_seeds(args.start_pool_seed, args.start_pool_size, reserved)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    # Its own RNG stream, from the run's seed: a resume restores it from the checkpoint.
+    return ForwardCurriculum(pool, seed=args.seed + 7919)

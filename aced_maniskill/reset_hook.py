@@ -88,6 +88,26 @@ class DemoResetMixin:
     def disable_curriculum(self) -> None:
         self._demos = None
 
+    def set_next_start_seeds(self, seeds: Union[int, Sequence[int], torch.Tensor]) -> None:
+        """Per env, the seed its next reset from the task's own distribution starts from (the forward
+        curriculum's pool seed), or -1 for ManiSkill's own unseeded draw. Used once, by the next reset
+        of that env that is a normal one (a curriculum stage's reset ignores it)."""
+        seeds = torch.as_tensor(seeds, dtype=torch.long, device=self.device).reshape(-1)
+        if seeds.numel() == 1:
+            seeds = seeds.expand(self.num_envs)
+        if seeds.numel() != self.num_envs:
+            raise ValueError(f"got {seeds.numel()} start seeds for {self.num_envs} envs")
+        self._next_start_seeds = seeds.clone()
+
+    @property
+    def next_start_seeds(self) -> torch.Tensor:
+        return self._next_start_seeds
+
+    @next_start_seeds.setter
+    def next_start_seeds(self, seeds) -> None:
+        # Lets a gymnasium vector env push one seed per worker: set_attr("next_start_seeds", [...]).
+        self.set_next_start_seeds(seeds)
+
     def task_attr(self, name: str, default=None):
         """An attribute the task may lack (goal_thresh is PickCube's, not StackCube's), or `default`.
         A method, so a CPU worker answers it through `call` instead of raising, which ends the worker."""
@@ -136,8 +156,45 @@ class DemoResetMixin:
         if self._demos.obs is not None:
             self._pending_demo_obs = (env_ids, self._demos.obs_at(flat))
 
+    def _take_start_seeds(self, seed, options) -> Optional[int]:
+        """Which envs of this reset start from a pushed start seed: noted per env (info["start_seed"])
+        and cleared. Returns the seed for a single-env (CPU) reset, which ManiSkill then seeds as a
+        plain reset(seed=s) would; on the GPU sim `_set_episode_rng` seeds each env's episode RNG."""
+        if not hasattr(self, "_next_start_seeds"):  # the first reset builds the scene
+            return None
+        env_idx = (options or {}).get("env_idx")
+        env_idx = torch.arange(self.num_envs, device=self.device) if env_idx is None else torch.as_tensor(
+            env_idx, device=self.device).long()
+        self._episode_start_seed[env_idx] = -1
+        self._pool_starts = None
+        if seed is not None:  # an explicit seed (evaluation, the first reset) wins
+            return None
+        pending = self._next_start_seeds[env_idx]
+        normal = self._stages[env_idx] == NORMAL_STAGE if self._demos is not None else torch.ones_like(pending, dtype=torch.bool)
+        use = (pending >= 0) & normal
+        if not bool(use.any()):
+            return None
+        ids, seeds = env_idx[use], pending[use]
+        self._episode_start_seed[ids] = seeds
+        self._next_start_seeds[ids] = -1
+        if self.num_envs == 1:
+            return int(seeds[0])
+        self._pool_starts = (ids, seeds)
+        return None
+
+    def _set_episode_rng(self, seed, env_idx):
+        super()._set_episode_rng(seed, env_idx)
+        if getattr(self, "_pool_starts", None) is not None:
+            from mani_skill.envs.utils.randomization.batched_rng import BatchedRNG
+
+            ids, seeds = (common.to_numpy(x) for x in self._pool_starts)
+            self._episode_seed[ids] = seeds
+            self._batched_episode_rng[ids] = BatchedRNG.from_seeds(seeds.tolist(), backend=self._batched_rng_backend).rngs
+            self._pool_starts = None
+
     def reset(self, seed=None, options=None):
-        obs, info = super().reset(seed=seed, options=options)
+        start_seed = self._take_start_seeds(seed, options)
+        obs, info = super().reset(seed=seed if start_seed is None else start_seed, options=options)
         if self._pending_demo_obs is not None:
             env_ids, demo_obs = self._pending_demo_obs
             tree.replace(obs, env_ids, common.to_tensor(demo_obs, device=self.device))
@@ -147,13 +204,17 @@ class DemoResetMixin:
 
     def get_info(self):
         info = super().get_info()
-        # The stage each env's current episode started in, so returns can be credited to it.
+        # The stage each env's current episode started in, so returns can be credited to it, and the
+        # start seed it was given (-1: none), so the forward curriculum can score that seed.
         info["curriculum_stage"] = self._episode_stage.clone()
+        info["start_seed"] = self._episode_start_seed.clone()
         return info
 
     def _load_scene(self, options: dict):
         super()._load_scene(options)
         self._episode_stage = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self._episode_start_seed = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
+        self._next_start_seeds = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
         self._pending_demo_obs = None
 
 

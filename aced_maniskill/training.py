@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
+from aced_maniskill.forward_curriculum import ForwardCurriculum, seed_scores
 from aced_maniskill.runs import TRAIN_EVAL_SEED_OFFSET
 from aced_maniskill.vector_envs import VecStep, evaluate
 
@@ -28,9 +29,13 @@ def evaluate_in_training(eval_envs, policy, args, summary: dict, writer, global_
 
 
 class EpisodeTracker:
-    """`controller=None` trains from the task's own initial states only (every episode is normal)."""
+    """`controller=None` trains from the task's own initial states only (every episode is normal).
+    With a `forward` curriculum, normal resets start from its pool seeds: once every curriculum worker
+    is on normal resets (forward_start "all_normal", RFCL's switch), or for each env as soon as the
+    worker it runs next is ("per_worker"); from the start without a reverse curriculum."""
 
-    def __init__(self, envs, controller: Optional[CurriculumController], c_max: int, summary: dict):
+    def __init__(self, envs, controller: Optional[CurriculumController], c_max: int, summary: dict,
+                 forward: Optional[ForwardCurriculum] = None, forward_start: str = "all_normal"):
         self.envs = envs
         self.controller = controller
         self.c_max = c_max
@@ -40,6 +45,30 @@ class EpisodeTracker:
         summary.setdefault("episodes_per_stage", {})
         self.episode_return = torch.zeros(envs.num_envs)
         self._period = defaultdict(lambda: [0, 0.0, 0.0])  # stage -> [episodes, successes, return sum]
+        self.forward, self.forward_start = forward, forward_start
+        self._start_seeds = np.full(envs.num_envs, -1, dtype=np.int64)  # pushed for each env's next normal reset
+        if forward is not None:
+            summary.setdefault("forward_curriculum", dict(started_at=None, history=[]))
+
+    def _forward_on(self, env: int) -> bool:
+        if self.forward is None:
+            return False
+        if self.controller is None or self.forward_start == "all_normal":
+            return self.all_normal
+        return int(self.controller.env_stages()[env]) == NORMAL_STAGE
+
+    def _push_start_seeds(self, envs) -> None:
+        """Draw the next start seed of each of `envs` that is due one; push them if anything changed."""
+        if self.forward is None:
+            return
+        before, drew = self._start_seeds.copy(), False
+        for env in envs:
+            on = self._forward_on(env)
+            self._start_seeds[env] = self.forward.draw() if on else -1
+            drew |= on
+        # A drawn seed is always pushed: the env cleared the one its reset used.
+        if drew or not np.array_equal(before, self._start_seeds):
+            self.envs.set_next_start_seeds(self._start_seeds)
 
     @property
     def all_normal(self) -> bool:
@@ -50,8 +79,12 @@ class EpisodeTracker:
         after a resume) from the envs' restored RNG streams."""
         if self.controller is not None:
             self.envs.set_stages(self.controller.first_stages())
+        if seed is None:  # a resumed run's envs start fresh episodes: from pool seeds where due
+            self._push_start_seeds(range(self.envs.num_envs))
         obs = self.envs.reset(seed=None if seed is None else [seed + i for i in range(self.envs.num_envs)])
         self._push_stages()
+        if seed is not None:
+            self._push_start_seeds(range(self.envs.num_envs))
         self.episode_return.zero_()
         return obs
 
@@ -65,9 +98,12 @@ class EpisodeTracker:
         done = (step.terminated | step.truncated).cpu()
         if not done.any():
             return
-        for env in done.nonzero().flatten().tolist():
+        finished = done.nonzero().flatten().tolist()
+        for env in finished:
             stage = int(step.episode_stage[env]) if self.controller is not None else NORMAL_STAGE
             ret = float(self.episode_return[env])
+            if self.forward is not None and step.episode_start_seed is not None and int(step.episode_start_seed[env]) >= 0:
+                self.forward.record(int(step.episode_start_seed[env]), bool(step.success[env]))
             if self.controller is not None:
                 self.controller.record_episode(env, ret, stage)
             period = self._period[stage]
@@ -78,17 +114,31 @@ class EpisodeTracker:
             counts[str(stage)] = counts.get(str(stage), 0) + 1
         self.episode_return[done] = 0
         self._push_stages()
+        # Their resets used the seeds pushed before; each is due a new one for its next reset.
+        self._push_start_seeds(finished)
 
     def end_iteration(self, global_step: int, seconds: float) -> list[tuple[int, int, int]]:
         """Algorithm 1, lines 9-15: the controller's check; switches go to the envs and the summary."""
-        if self.controller is None:
-            return []
-        switches = self.controller.end_iteration()
-        if switches:
-            self._push_stages()
-            for worker, old, new in switches:
-                self.summary["switches"].append(dict(step=global_step, worker=worker, old=old, new=new))
-        self._note_milestones(global_step, seconds)
+        switches = []
+        if self.controller is not None:
+            switches = self.controller.end_iteration()
+            if switches:
+                self._push_stages()
+                for worker, old, new in switches:
+                    self.summary["switches"].append(dict(step=global_step, worker=worker, old=old, new=new))
+            self._note_milestones(global_step, seconds)
+        if self.forward is not None:
+            record = self.summary["forward_curriculum"]
+            # Envs that became due a pool seed (the curriculum finished, or their next worker left it).
+            due = [env for env in range(self.envs.num_envs) if self._start_seeds[env] < 0 and self._forward_on(env)]
+            if due:
+                self._push_start_seeds(due)
+            if record["started_at"] is None and (self._start_seeds >= 0).any():
+                record["started_at"] = global_step
+            if record["started_at"] is not None:
+                stats = self.forward.stats()
+                record.update(stats)
+                record["history"].append([global_step, stats["solved_fraction"], stats["effective_size"]])
         return switches
 
     def _note_milestones(self, global_step: int, seconds: float) -> None:
@@ -114,6 +164,14 @@ class EpisodeTracker:
             writer.add_scalar(f"train/success_stage_{stage}", success, global_step)
             writer.add_scalar(f"train/return_stage_{stage}", ret, global_step)
             writer.add_scalar(f"train/episodes_stage_{stage}", n, global_step)
+        if self.forward is not None and self.summary["forward_curriculum"]["started_at"] is not None:
+            record = self.summary["forward_curriculum"]
+            writer.add_scalar("forward/solved_fraction", record["solved_fraction"], global_step)
+            writer.add_scalar("forward/effective_size", record["effective_size"], global_step)
+            for name, count in record["scores"].items():
+                writer.add_scalar(f"forward/seeds_{name}", count, global_step)
+            writer.add_histogram("forward/seed_scores", seed_scores(self.forward.history), global_step,
+                                 bins=np.arange(0.5, 4.5))
         if self.controller is None:
             return
         writer.add_scalar("curriculum/switches", len(switches), global_step)
@@ -130,6 +188,8 @@ class EpisodeTracker:
 
     def status(self, period: dict) -> str:
         parts = []
+        if self.forward is not None and self.summary["forward_curriculum"]["started_at"] is not None:
+            parts.append(f"pool solved {self.summary['forward_curriculum']['solved_fraction']:.0%}")
         if self.controller is not None:
             counts = self.controller.stage_counts()
             hist = " ".join(f"s{s}:{counts[s]}" for s in range(1, self.c_max + 1) if counts[s])

@@ -30,6 +30,8 @@ class VecStep:
     # [N] bool per other boolean term of the task's evaluation on this step (e.g. is_grasped,
     # is_obj_placed, is_robot_static): what a success needs, to see which part a policy misses.
     terms: dict = field(default_factory=dict)
+    # [N] the start seed the finishing episode was given (where done; -1: none), for the forward curriculum
+    episode_start_seed: Optional[torch.Tensor] = None
 
 
 def task_terms(info: dict, num_envs: int) -> dict:
@@ -143,6 +145,7 @@ class CpuVectorEnv(_StageCache):
         obs = torch.from_numpy(obs).float()
         final_obs = obs.clone()
         stage = torch.full((self.num_envs,), NORMAL_STAGE, dtype=torch.long)
+        start_seed = torch.full((self.num_envs,), -1, dtype=torch.long)
         success = torch.from_numpy(np.asarray(info.get("success", np.zeros(self.num_envs, bool)), dtype=bool))
         terms = task_terms(info, self.num_envs)
         if "final_obs" in info:
@@ -151,6 +154,7 @@ class CpuVectorEnv(_StageCache):
                 final_obs[i] = torch.from_numpy(info["final_obs"][i])
             final_info = info["final_info"]
             stage[done] = torch.from_numpy(final_info["curriculum_stage"][done].astype(np.int64))
+            start_seed[done] = torch.from_numpy(final_info["start_seed"][done].astype(np.int64))
             success[done] = torch.from_numpy(final_info["success"][done].astype(bool))
             # A finished env's info is its reset's: its step's terms are in final_info.
             done_mask = torch.from_numpy(np.asarray(done, dtype=bool))
@@ -158,8 +162,9 @@ class CpuVectorEnv(_StageCache):
                      for key, value in task_terms(final_info, self.num_envs).items()}
         elif "curriculum_stage" in info:
             stage = torch.from_numpy(info["curriculum_stage"].astype(np.int64))
+            start_seed = torch.from_numpy(info["start_seed"].astype(np.int64))
         return VecStep(obs, torch.from_numpy(reward).float(), torch.from_numpy(terminated),
-                       torch.from_numpy(truncated), final_obs, stage, success, terms)
+                       torch.from_numpy(truncated), final_obs, stage, success, terms, start_seed)
 
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.envs.call("load_curriculum_demos", path, num_demos, c_max)
@@ -171,6 +176,10 @@ class CpuVectorEnv(_StageCache):
 
     def _push_stages(self, stages: np.ndarray) -> None:
         self.envs.set_attr("curriculum_stages", [int(s) for s in stages])
+
+    def set_next_start_seeds(self, seeds) -> None:
+        """Per env, the seed of its next normal reset (-1: ManiSkill's own draw)."""
+        self.envs.set_attr("next_start_seeds", [int(s) for s in seeds])
 
     def _disable(self) -> None:
         self.envs.call("disable_curriculum")
@@ -232,7 +241,7 @@ class GpuVectorEnv(_StageCache):
             final_obs, step_info = obs, info
         return VecStep(obs.float(), reward.float(), terminated.bool(), truncated.bool(), final_obs.float(),
                        step_info["curriculum_stage"].long(), step_info["success"].bool(),
-                       task_terms(step_info, self.num_envs))
+                       task_terms(step_info, self.num_envs), step_info["start_seed"].long())
 
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.base.load_curriculum_demos(path, num_demos, c_max)
@@ -242,6 +251,9 @@ class GpuVectorEnv(_StageCache):
 
     def _push_stages(self, stages: np.ndarray) -> None:
         self.base.set_curriculum_stages(torch.as_tensor(stages, device=self.device))
+
+    def set_next_start_seeds(self, seeds) -> None:
+        self.base.set_next_start_seeds(torch.as_tensor(np.asarray(seeds), device=self.device))
 
     def _disable(self) -> None:
         self.base.disable_curriculum()

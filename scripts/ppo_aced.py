@@ -29,7 +29,7 @@ from aced_maniskill.runs import (
     StopRequest, converged_at, end_run, make_run_dir, note_resume, rng_state, save_checkpoint, set_rng_state,
     settings_from_checkpoint, write_json,
 )
-from aced_maniskill.config import check_args, curriculum_workers, load_run_demos, task_defaults
+from aced_maniskill.config import check_args, curriculum_workers, forward_curriculum, load_run_demos, task_defaults
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
 
@@ -76,6 +76,16 @@ class Args:
     obs_norm: Literal["auto", "demos", "running"] = "auto"
     """observation normalisation: fixed demo statistics, or running statistics of the run's own rollouts
     (auto: demos when the run uses demos, else running)"""
+    forward_curriculum: bool = False
+    """forward curriculum (RFCL's): normal resets start from a pool of the task's own seeds drawn by priority,
+    the seeds at the edge of what the policy solves first"""
+    start_pool_size: int = 1000
+    """seeds in the forward curriculum's pool"""
+    start_pool_seed: int = 0
+    """first seed of the pool (seeds start-pool-seed .. + start-pool-size - 1; disjoint from the evaluation seeds)"""
+    forward_start: Literal["all_normal", "per_worker"] = "all_normal"
+    """when an env's normal resets draw pool seeds: once every curriculum worker is on normal resets (RFCL's
+    switch), or per env as soon as the worker it runs next is"""
 
     # Behaviour cloning
     bc: bool = True
@@ -284,6 +294,7 @@ def main(args: Args):
     ckpt, eval_ckpt = (None, saved) if args.evaluate else (saved, None)  # resuming / evaluating
     check_args(args)
     args = resolve_defaults(args)
+    forward = forward_curriculum(args)
     run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None)
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -358,13 +369,15 @@ def main(args: Args):
     envs = make_env(args, args.num_envs, args.seed, train=True)
     if args.aced:
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
-    tracker = EpisodeTracker(envs, controller, args.c_max, summary)
+    tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start)
 
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
         if controller is not None:
             controller.load_state_dict(ckpt["controller"])
+        if forward is not None and ckpt.get("forward") is not None:
+            forward.load_state_dict(ckpt["forward"])
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
@@ -389,6 +402,7 @@ def main(args: Args):
     def checkpoint(iteration):
         save_checkpoint(run_dir / "checkpoint.pt", agent=agent.state_dict(), optimizer=optimizer.state_dict(),
                         controller=controller.state_dict() if controller else None, rng=rng_state(envs),
+                        forward=forward.state_dict() if forward else None,
                         global_step=global_step, iteration=iteration, elapsed=elapsed(), summary=summary,
                         args=asdict(args))
 

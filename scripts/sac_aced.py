@@ -22,7 +22,7 @@ from torch.nn import functional as F
 from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.bc import behaviour_cloning
-from aced_maniskill.config import check_args, curriculum_workers, load_run_demos, task_defaults
+from aced_maniskill.config import check_args, curriculum_workers, forward_curriculum, load_run_demos, task_defaults
 from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
@@ -80,6 +80,16 @@ class Args:
     obs_norm: Literal["auto", "demos", "running"] = "auto"
     """observation normalisation: fixed demo statistics, or running statistics of collected transitions
     (auto: demos when the run uses demos, else running)"""
+    forward_curriculum: bool = False
+    """forward curriculum (RFCL's): normal resets start from a pool of the task's own seeds drawn by priority,
+    the seeds at the edge of what the policy solves first"""
+    start_pool_size: int = 1000
+    """seeds in the forward curriculum's pool"""
+    start_pool_seed: int = 0
+    """first seed of the pool (seeds start-pool-seed .. + start-pool-size - 1; disjoint from the evaluation seeds)"""
+    forward_start: Literal["all_normal", "per_worker"] = "all_normal"
+    """when an env's normal resets draw pool seeds: once every curriculum worker is on normal resets (RFCL's
+    switch), or per env as soon as the worker it runs next is"""
     bc_epochs: int = 0
     """BC warm start of the actor (most epochs, held-out early stopping; 0: none)"""
 
@@ -399,6 +409,7 @@ def main(args: Args):
     ckpt, eval_ckpt = (None, saved) if args.evaluate else (saved, None)  # resuming / evaluating
     check_args(args)
     args = resolve_defaults(args)
+    forward = forward_curriculum(args)
     run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None)
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -468,12 +479,14 @@ def main(args: Args):
     envs = make_env(args, args.num_envs, args.seed, train=True)
     if args.aced:
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
-    tracker = EpisodeTracker(envs, controller, args.c_max, summary)
+    tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start)
 
     if ckpt is not None:
         learner.load_state_dict(ckpt)
         if controller is not None:
             controller.load_state_dict(ckpt["controller"])
+        if forward is not None and ckpt.get("forward") is not None:
+            forward.load_state_dict(ckpt["forward"])
         if ckpt.get("buffer") is not None:
             rb.load_state_dict(ckpt["buffer"])
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
@@ -494,6 +507,7 @@ def main(args: Args):
     def checkpoint(iteration):
         save_checkpoint(run_dir / "checkpoint.pt", **learner.state_dict(),
                         controller=controller.state_dict() if controller else None, rng=rng_state(envs),
+                        forward=forward.state_dict() if forward else None,
                         global_step=global_step, iteration=iteration, elapsed=elapsed(),
                         summary=summary, args=asdict(args), buffer=rb.state_dict() if args.save_buffer else None)
 

@@ -96,24 +96,40 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
-def demo_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("demos")
+def demo_dir(tmp_path_factory, request):
+    """One folder of demo files for the whole run: with several test processes (pytest-xdist) the first
+    that needs a file makes it and the others wait for it (`shared_file`)."""
+    base = tmp_path_factory.getbasetemp()
+    path = (base.parent if hasattr(request.config, "workerinput") else base) / "shared_demos"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+@contextlib.contextmanager
+def shared_file(path):
+    """Hold `path`'s lock while making it (if no other test process has), across test processes."""
+    from filelock import FileLock
+
+    with FileLock(str(path) + ".lock"):
+        yield path.exists() and path.with_suffix(".json").exists()
 
 
 @pytest.fixture(scope="session")
 def pick_demos(demo_dir):
     """8 PickCubeBinary demos from the generator (2 CPU workers)."""
     out = demo_dir / "pick.h5"
-    log = train("generate_demos", "--env-id", "PickCubeBinary-v1", "--num-demos", 8, "--seed", 100,
-                "--num-workers", 2, "--chunk-size", 5, "--out", out)
+    with shared_file(out) as made:
+        log = "" if made else train("generate_demos", "--env-id", "PickCubeBinary-v1", "--num-demos", 8, "--seed", 100,
+                                    "--num-workers", 2, "--chunk-size", 5, "--out", out)
     return out, log
 
 
 @pytest.fixture(scope="session")
 def stack_demos(demo_dir):
     out = demo_dir / "stack.h5"
-    log = train("generate_demos", "--env-id", "StackCubeBinary-v1", "--num-demos", 4, "--seed", 200,
-                "--num-workers", 2, "--chunk-size", 2, "--out", out)
+    with shared_file(out) as made:
+        log = "" if made else train("generate_demos", "--env-id", "StackCubeBinary-v1", "--num-demos", 4, "--seed", 200,
+                                    "--num-workers", 2, "--chunk-size", 2, "--out", out)
     return out, log
 
 
@@ -124,8 +140,10 @@ def maniskill_demos(demo_dir):
     out = {}
     for env_id in ("PickCube-v1", "StackCube-v1", "PushCube-v1"):
         path = demo_dir / f"{env_id}.h5"
-        train("generate_demos", "--env-id", env_id, "--num-demos", 2, "--seed", 400, "--num-workers", 2,
-              "--chunk-size", 1, "--out", path)
+        with shared_file(path) as made:
+            if not made:
+                train("generate_demos", "--env-id", env_id, "--num-demos", 2, "--seed", 400, "--num-workers", 2,
+                      "--chunk-size", 1, "--out", path)
         out[env_id] = path
     return out
 
