@@ -1,5 +1,6 @@
 """Replay for off-policy learning: a ring buffer of transition tensors on the training device,
-and batches that mix online transitions with a fixed buffer of demo transitions."""
+and batches that mix online transitions with a fixed offline buffer (the demo transitions, and
+with --keep-curriculum-replay what was collected during the reverse curriculum)."""
 
 from typing import Optional
 
@@ -55,6 +56,10 @@ class ReplayBuffer:
         idx = torch.randint(self.size, (n,), generator=generator, device="cpu").to(self.device)
         return {key: value[idx] for key, value in self.data.items()}
 
+    def transitions(self) -> dict:
+        """The stored transitions (in no particular order once the ring has wrapped)."""
+        return {key: value[: self.size] for key, value in self.data.items()}
+
     def state_dict(self) -> dict:
         return dict(data={k: v[: self.size].clone() if self.size < self.capacity else v.clone() for k, v in self.data.items()},
                     pos=self.pos, size=self.size, capacity=self.capacity)
@@ -67,10 +72,17 @@ class ReplayBuffer:
         self.pos, self.size = state["pos"], state["size"]
 
 
+def keep_replay(online: ReplayBuffer, demos: Optional[ReplayBuffer]) -> ReplayBuffer:
+    """RFCL's second stage: the online transitions so far, with the demo transitions, as one fixed
+    offline buffer (sampled uniformly, so the demos keep their share of it, not of each batch)."""
+    parts = [online.transitions()] + ([demos.transitions()] if demos is not None and len(demos) else [])
+    return ReplayBuffer.from_transitions({key: torch.cat([p[key] for p in parts]) for key in FIELDS}, online.device)
+
+
 def sample_mixed(online: ReplayBuffer, demos: Optional[ReplayBuffer], batch_size: int, demo_ratio: float,
                  generator: Optional[torch.Generator] = None) -> dict:
-    """A batch with round(demo_ratio * batch_size) demo transitions and the rest online ones
-    (all online without demos)."""
+    """A batch with round(demo_ratio * batch_size) transitions of the offline buffer `demos` and the
+    rest online ones (all online without an offline buffer)."""
     num_demo = round(demo_ratio * batch_size) if demos is not None and len(demos) else 0
     parts = [online.sample(batch_size - num_demo, generator)]
     if num_demo:

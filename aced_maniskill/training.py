@@ -50,22 +50,23 @@ class EpisodeTracker:
         if forward is not None:
             summary.setdefault("forward_curriculum", dict(started_at=None, history=[]))
 
-    def _forward_on(self, env: int) -> bool:
+    def _forward_on(self) -> np.ndarray:
+        """Which envs start their normal resets from pool seeds (the stages are read once: a per-env
+        read would cost O(envs) each)."""
         if self.forward is None:
-            return False
+            return np.zeros(self.envs.num_envs, dtype=bool)
         if self.controller is None or self.forward_start == "all_normal":
-            return self.all_normal
-        return int(self.controller.env_stages()[env]) == NORMAL_STAGE
+            return np.full(self.envs.num_envs, self.all_normal)
+        return np.asarray(self.controller.env_stages()) == NORMAL_STAGE
 
     def _push_start_seeds(self, envs) -> None:
         """Draw the next start seed of each of `envs` that is due one; push them if anything changed."""
         if self.forward is None:
             return
-        before, drew = self._start_seeds.copy(), False
+        before, drew, on = self._start_seeds.copy(), False, self._forward_on()
         for env in envs:
-            on = self._forward_on(env)
-            self._start_seeds[env] = self.forward.draw() if on else -1
-            drew |= on
+            self._start_seeds[env] = self.forward.draw() if on[env] else -1
+            drew |= bool(on[env])
         # A drawn seed is always pushed: the env cleared the one its reset used.
         if drew or not np.array_equal(before, self._start_seeds):
             self.envs.set_next_start_seeds(self._start_seeds)
@@ -130,7 +131,7 @@ class EpisodeTracker:
         if self.forward is not None:
             record = self.summary["forward_curriculum"]
             # Envs that became due a pool seed (the curriculum finished, or their next worker left it).
-            due = [env for env in range(self.envs.num_envs) if self._start_seeds[env] < 0 and self._forward_on(env)]
+            due = np.flatnonzero((self._start_seeds < 0) & self._forward_on()).tolist()
             if due:
                 self._push_start_seeds(due)
             if record["started_at"] is None and (self._start_seeds >= 0).any():

@@ -4,8 +4,9 @@
     python scripts/sac_aced.py --algo ddpg --num-demos 5          # the paper's ACED + DDPG row
 
 Each batch draws --demo-ratio of its transitions from a fixed buffer of the demo transitions
-(`--no-demo-replay` turns that off), the rest from the online buffer. `--no-aced` trains from the
-task's own initial states only. Success terminations are not bootstrapped; time-limit truncations
+(`--no-demo-replay` turns that off), the rest from the online buffer. With `--keep-curriculum-replay`
+the transitions collected until every worker is on normal resets join that fixed buffer and the online
+buffer starts again empty (RFCL's second stage). `--no-aced` trains from the task's own initial states only. Success terminations are not bootstrapped; time-limit truncations
 are, from the true final observation.
 """
 
@@ -26,7 +27,7 @@ from aced_maniskill.config import check_args, curriculum_workers, forward_curric
 from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
-from aced_maniskill.replay import ReplayBuffer, sample_mixed
+from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
 from aced_maniskill.runs import (
     StopRequest, converged_at, end_run, make_run_dir, note_resume, rng_state, save_checkpoint, set_rng_state,
     settings_from_checkpoint, write_json,
@@ -77,6 +78,11 @@ class Args:
     """put the demo transitions in an offline buffer that every batch samples from"""
     demo_ratio: float = 0.5
     """fraction of each batch drawn from the demo buffer"""
+    demo_ratio_after: Optional[float] = None
+    """fraction of each batch from the offline buffer once every worker is on normal resets (default: --demo-ratio)"""
+    keep_curriculum_replay: bool = False
+    """when every worker is on normal resets, the online transitions so far join the demos in the fixed offline
+    buffer and the online buffer starts again empty (RFCL's second stage)"""
     obs_norm: Literal["auto", "demos", "running"] = "auto"
     """observation normalisation: fixed demo statistics, or running statistics of collected transitions
     (auto: demos when the run uses demos, else running)"""
@@ -189,8 +195,12 @@ def resolve_defaults(args: Args) -> Args:
     args.num_min_q = args.num_min_q or min(2, args.num_q)
     if not 1 <= args.num_min_q <= args.num_q:
         raise UsageError(f"--num-min-q must lie in 1..--num-q ({args.num_q}), got {args.num_min_q}")
-    if not 0 <= args.demo_ratio < 1:
-        raise UsageError(f"--demo-ratio must lie in [0, 1), got {args.demo_ratio}")
+    for flag, ratio in (("--demo-ratio", args.demo_ratio), ("--demo-ratio-after", args.demo_ratio_after)):
+        if ratio is not None and not 0 <= ratio < 1:
+            raise UsageError(f"{flag} must lie in [0, 1), got {ratio}")
+    if args.keep_curriculum_replay and not args.aced:
+        raise UsageError("--keep-curriculum-replay keeps what the reverse curriculum collected: drop --no-aced")
+    args.demo_ratio_after = args.demo_ratio if args.demo_ratio_after is None else args.demo_ratio_after
     args.run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.algo}__{args.seed}__{int(time.time())}"
     return args
 
@@ -460,11 +470,12 @@ def main(args: Args):
     controller = CurriculumController(args.num_envs, args.c_max, args.threshold, check_period, args.window,
                                       num_workers=args.curriculum_workers) if args.aced else None
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device)
-    demo_rb = ReplayBuffer.from_transitions(demos.transitions(), device) if args.demo_replay else None
+    # The fixed part of every batch: the demo transitions, joined by the curriculum's with --keep-curriculum-replay.
+    offline_rb = ReplayBuffer.from_transitions(demos.transitions(), device) if args.demo_replay else None
     summary = dict(args=asdict(args), algo=args.algo, demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
                    goal_thresh=eval_envs.task_attr("goal_thresh"),
-                   demo_transitions=len(demo_rb) if demo_rb else 0, evals=[], bc=None)
+                   demo_transitions=len(offline_rb) if offline_rb else 0, evals=[], bc=None, kept_replay=None)
     global_step, start_iteration, elapsed_before = 0, 1, 0.0
 
     if args.bc_epochs and ckpt is None:
@@ -489,6 +500,9 @@ def main(args: Args):
             forward.load_state_dict(ckpt["forward"])
         if ckpt.get("buffer") is not None:
             rb.load_state_dict(ckpt["buffer"])
+        if ckpt.get("offline") is not None:
+            offline_rb = ReplayBuffer(ckpt["offline"]["capacity"], obs_dim, action_dim, device)
+            offline_rb.load_state_dict(ckpt["offline"])
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
@@ -509,13 +523,15 @@ def main(args: Args):
                         controller=controller.state_dict() if controller else None, rng=rng_state(envs),
                         forward=forward.state_dict() if forward else None,
                         global_step=global_step, iteration=iteration, elapsed=elapsed(),
-                        summary=summary, args=asdict(args), buffer=rb.state_dict() if args.save_buffer else None)
+                        summary=summary, args=asdict(args), buffer=rb.state_dict() if args.save_buffer else None,
+                        offline=offline_rb.state_dict() if args.save_buffer and summary.get("kept_replay") else None)
 
     iteration = start_iteration - 1
     update_credit = 0.0
     with StopRequest() as stop:
         for iteration in range(start_iteration, num_iterations + 1):
             iteration_start, update_time, stats = time.time(), 0.0, {}
+            ratio = args.demo_ratio_after if tracker.all_normal else args.demo_ratio
             for _ in range(iteration_steps // args.num_envs):
                 with torch.no_grad():
                     if global_step < args.learning_starts and ckpt is None:
@@ -528,7 +544,7 @@ def main(args: Args):
                     update_credit += args.utd * args.num_envs
                     t0 = time.time()
                     while update_credit >= 1:
-                        stats = learner.update(sample_mixed(rb, demo_rb, args.batch_size, args.demo_ratio))
+                        stats = learner.update(sample_mixed(rb, offline_rb, args.batch_size, ratio))
                         update_credit -= 1
                     update_time += time.time() - t0
                 out = envs.step_wait()
@@ -541,6 +557,11 @@ def main(args: Args):
                 global_step += args.num_envs
 
             switches = tracker.end_iteration(global_step, elapsed())
+            if args.keep_curriculum_replay and tracker.all_normal and summary.get("kept_replay") is None:
+                offline_rb = keep_replay(rb, offline_rb)
+                rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device)
+                summary["kept_replay"] = dict(step=global_step, transitions=len(offline_rb))
+                print(f"every worker on normal resets: {len(offline_rb)} transitions kept as offline replay", flush=True)
             period = tracker.pop_period()
             seconds = time.time() - iteration_start
             sps = int(iteration_steps / seconds)
@@ -552,7 +573,7 @@ def main(args: Args):
                               (iteration_steps * args.utd) / update_time if update_time else 0.0, global_step)
             writer.add_scalar("charts/num_updates", learner.num_updates, global_step)
             writer.add_scalar("replay/online_size", len(rb), global_step)
-            writer.add_scalar("replay/demo_size", len(demo_rb) if demo_rb else 0, global_step)
+            writer.add_scalar("replay/offline_size", len(offline_rb) if offline_rb else 0, global_step)
             tracker.log(writer, global_step, period, switches)
 
             status = f"it {iteration}/{num_iterations} step {global_step} SPS {sps} {tracker.status(period)}"

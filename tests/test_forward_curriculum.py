@@ -214,3 +214,40 @@ def test_bad_pool_settings_are_refused_before_any_work(args, message, tmp_path):
 
     assert message in usage_error("ppo_aced", "--forward-curriculum", *args, "--runs-dir", tmp_path)
     assert not any(tmp_path.iterdir())
+
+
+class _SeedRecordingEnvs:
+    """The slice of a vector env EpisodeTracker talks to, recording the pushed start seeds."""
+
+    def __init__(self, num_envs):
+        self.num_envs, self.pushed = num_envs, []
+
+    def set_stages(self, stages):
+        pass
+
+    def set_next_start_seeds(self, seeds):
+        self.pushed.append(np.array(seeds))
+
+
+@pytest.mark.parametrize("mode", ["per_worker", "all_normal"])
+def test_pool_seeds_go_to_the_envs_whose_next_worker_is_on_normal_resets(mode):
+    from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
+    from aced_maniskill.forward_curriculum import ForwardCurriculum
+    from aced_maniskill.training import EpisodeTracker
+
+    controller = CurriculumController(num_envs=3, c_max=1, threshold=0.5, check_period=1, window=1)
+    envs = _SeedRecordingEnvs(3)
+    tracker = EpisodeTracker(envs, controller, 1, {}, ForwardCurriculum(range(100, 110), seed=0), mode)
+    controller.record_episode(1, 1.0, 1)  # only worker 1 solves stage 1 = C_max, and moves to normal resets
+    assert controller.end_iteration() == [(1, 1, NORMAL_STAGE)]
+    tracker.end_iteration(global_step=10, seconds=1.0)
+    if mode == "per_worker":
+        assert len(envs.pushed) == 1 and (envs.pushed[0] >= 0).tolist() == [False, True, False]
+        assert 100 <= envs.pushed[0][1] < 110 and tracker.summary["forward_curriculum"]["started_at"] == 10
+    else:
+        assert envs.pushed == [] and tracker.summary["forward_curriculum"]["started_at"] is None
+    for worker in (0, 2):
+        controller.record_episode(worker, 1.0, 1)
+    controller.end_iteration()
+    tracker.end_iteration(global_step=20, seconds=2.0)
+    assert (envs.pushed[-1] >= 0).all()  # everyone on normal resets: every env draws, in both modes
