@@ -2,7 +2,7 @@
 and batches that mix online transitions with a fixed offline buffer (the demo transitions, and
 with --keep-curriculum-replay what was collected during the reverse curriculum)."""
 
-from typing import Optional
+from typing import Optional, Sequence
 
 import torch
 
@@ -12,7 +12,13 @@ FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
 class ReplayBuffer:
     """Keeps the newest `capacity` transitions. `next_obs` is the true next observation (the final
     one where an episode ended) and `terminated` marks success ends, which are not bootstrapped;
-    time-limit truncations are stored as not terminated, so they are."""
+    time-limit truncations are stored as not terminated, so they are.
+
+    Adds that pass `done` (the episode ended: terminated or truncated) also record, for hindsight
+    relabelling, each transition's episode and step in it. Such adds carry one transition per env,
+    the same envs each time, so an env's next transition lies `stride` (the number of envs) slots on
+    and a later step of the same episode is found without a search; every env's episode ends
+    independently (partial resets)."""
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, device="cpu"):
         if capacity < 1:
@@ -26,6 +32,12 @@ class ReplayBuffer:
             terminated=torch.zeros(capacity, dtype=torch.bool, device=self.device),
         )
         self.pos, self.size = 0, 0
+        self.stride: Optional[int] = None  # envs per add, once episodes are recorded
+        self.episode = torch.zeros(capacity, dtype=torch.long, device=self.device)  # episode id mod capacity
+        self.step = torch.zeros(capacity, dtype=torch.long, device=self.device)  # step within the episode
+        self.episode_length = torch.zeros(capacity, dtype=torch.long, device=self.device)  # steps stored so far
+        self.env_episode = self.env_step = None  # per env: its running episode's id and step
+        self.next_episode = 0
 
     @classmethod
     def from_transitions(cls, transitions: dict, device="cpu") -> "ReplayBuffer":
@@ -34,35 +46,97 @@ class ReplayBuffer:
         buf.add(**transitions)
         return buf
 
+    @classmethod
+    def from_episodes(cls, transitions: dict, lengths: Sequence[int], device="cpu") -> "ReplayBuffer":
+        """A fixed buffer of whole episodes stored one after another (demos), with their episode records."""
+        buf = cls.from_transitions(transitions, device)
+        lengths = torch.as_tensor(list(lengths), dtype=torch.long, device=buf.device)
+        if int(lengths.sum()) != len(buf):
+            raise ValueError(f"episode lengths sum to {int(lengths.sum())}, not the {len(buf)} transitions")
+        buf.stride = 1
+        buf.episode = torch.repeat_interleave(torch.arange(len(lengths), device=buf.device), lengths)
+        starts = torch.cumsum(lengths, 0) - lengths
+        buf.step = torch.arange(len(buf), device=buf.device) - starts[buf.episode]
+        buf.episode_length[: len(lengths)] = lengths
+        return buf
+
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, actions, rewards, next_obs, terminated) -> None:
-        """Append a batch of transitions, overwriting the oldest once full."""
+    def add(self, obs, actions, rewards, next_obs, terminated, done=None) -> None:
+        """Append a batch of transitions, overwriting the oldest once full; with `done`, one per env."""
         batch = dict(obs=obs, actions=actions, rewards=rewards, next_obs=next_obs, terminated=terminated)
         n = len(obs)
         if n > self.capacity:  # only the newest capacity of them survive anyway
+            if done is not None:
+                raise ValueError(f"an add of {n} envs' transitions does not fit a buffer of {self.capacity}")
             batch = {k: v[-self.capacity :] for k, v in batch.items()}
             n = self.capacity
         idx = (self.pos + torch.arange(n, device=self.device)) % self.capacity
         for key, value in batch.items():
             self.data[key][idx] = value.to(self.device, self.data[key].dtype)
+        if done is not None:
+            self._record_episodes(idx, done.to(self.device, torch.bool))
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
-    def sample(self, n: int, generator: Optional[torch.Generator] = None) -> dict:
+    def _record_episodes(self, idx: torch.Tensor, done: torch.Tensor) -> None:
+        if self.stride is None:
+            self.stride = len(idx)
+            self.env_episode = torch.arange(self.stride, device=self.device)
+            self.env_step = torch.zeros(self.stride, dtype=torch.long, device=self.device)
+            self.next_episode = self.stride
+        elif len(idx) != self.stride:
+            raise ValueError(f"episode records need one transition per env in every add: {len(idx)}, not {self.stride}")
+        # Ids mod capacity never collide in the buffer: a reused id's old episode has been overwritten.
+        episode = self.env_episode % self.capacity
+        self.episode[idx], self.step[idx] = episode, self.env_step
+        self.episode_length[episode] = self.env_step + 1
+        self.env_step = torch.where(done, 0, self.env_step + 1)
+        new = int(done.sum())
+        self.env_episode[done] = self.next_episode + torch.arange(new, device=self.device)
+        self.next_episode += new
+
+    def end_episodes(self) -> None:
+        """Every env starts a new episode (a resumed run's envs reset)."""
+        if self.env_episode is not None:
+            self.env_episode = self.next_episode + torch.arange(self.stride, device=self.device)
+            self.env_step.zero_()
+            self.next_episode += self.stride
+
+    def sample_indices(self, n: int, generator: Optional[torch.Generator] = None) -> torch.Tensor:
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx = torch.randint(self.size, (n,), generator=generator, device="cpu").to(self.device)
-        return {key: value[idx] for key, value in self.data.items()}
+        return torch.randint(self.size, (n,), generator=generator, device="cpu").to(self.device)
+
+    def sample(self, n: int, generator: Optional[torch.Generator] = None, relabel=None) -> dict:
+        """`relabel(buffer, idx, batch, generator) -> batch`: hindsight goals for some of the batch."""
+        idx = self.sample_indices(n, generator)
+        batch = {key: value[idx] for key, value in self.data.items()}
+        return relabel(self, idx, batch, generator) if relabel is not None else batch
+
+    def future_indices(self, idx: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+        """HER's 'future' strategy: for each transition, one of the same episode at the same or a later
+        step, uniformly (its own next observation counts)."""
+        if self.stride is None:
+            raise ValueError("this buffer holds no episode records (add transitions with done=...)")
+        left = self.episode_length[self.episode[idx]] - self.step[idx]  # steps from this one to the last stored
+        u = torch.rand(len(idx), generator=generator, device="cpu").to(self.device)
+        offset = (u * left).long().clamp(max=left - 1)
+        return (idx + offset * self.stride) % self.capacity
 
     def transitions(self) -> dict:
         """The stored transitions (in no particular order once the ring has wrapped)."""
         return {key: value[: self.size] for key, value in self.data.items()}
 
     def state_dict(self) -> dict:
-        return dict(data={k: v[: self.size].clone() if self.size < self.capacity else v.clone() for k, v in self.data.items()},
-                    pos=self.pos, size=self.size, capacity=self.capacity)
+        keep = self.size if self.size < self.capacity else self.capacity
+        episodes = None if self.stride is None else dict(
+            stride=self.stride, episode=self.episode[:keep].clone(), step=self.step[:keep].clone(),
+            episode_length=self.episode_length.clone(), next_episode=self.next_episode,
+            env_episode=self.env_episode.clone(), env_step=self.env_step.clone())
+        return dict(data={k: v[:keep].clone() for k, v in self.data.items()},
+                    pos=self.pos, size=self.size, capacity=self.capacity, episodes=episodes)
 
     def load_state_dict(self, state: dict) -> None:
         if state["capacity"] != self.capacity:
@@ -70,6 +144,14 @@ class ReplayBuffer:
         for key, value in state["data"].items():
             self.data[key][: len(value)] = value.to(self.device)
         self.pos, self.size = state["pos"], state["size"]
+        episodes = state.get("episodes")
+        if episodes is not None:
+            self.stride, self.next_episode = episodes["stride"], episodes["next_episode"]
+            self.episode[: len(episodes["episode"])] = episodes["episode"].to(self.device)
+            self.step[: len(episodes["step"])] = episodes["step"].to(self.device)
+            self.episode_length.copy_(episodes["episode_length"].to(self.device))
+            self.env_episode = episodes["env_episode"].to(self.device)
+            self.env_step = episodes["env_step"].to(self.device)
 
 
 def keep_replay(online: ReplayBuffer, demos: Optional[ReplayBuffer]) -> ReplayBuffer:
@@ -80,11 +162,12 @@ def keep_replay(online: ReplayBuffer, demos: Optional[ReplayBuffer]) -> ReplayBu
 
 
 def sample_mixed(online: ReplayBuffer, demos: Optional[ReplayBuffer], batch_size: int, demo_ratio: float,
-                 generator: Optional[torch.Generator] = None) -> dict:
+                 generator: Optional[torch.Generator] = None, relabel=None, relabel_demos: bool = False) -> dict:
     """A batch with round(demo_ratio * batch_size) transitions of the offline buffer `demos` and the
-    rest online ones (all online without an offline buffer)."""
+    rest online ones (all online without an offline buffer); `relabel` applies to the online part, and with
+    `relabel_demos` to the offline part too."""
     num_demo = round(demo_ratio * batch_size) if demos is not None and len(demos) else 0
-    parts = [online.sample(batch_size - num_demo, generator)]
+    parts = [online.sample(batch_size - num_demo, generator, relabel)]
     if num_demo:
-        parts.append(demos.sample(num_demo, generator))
+        parts.append(demos.sample(num_demo, generator, relabel if relabel_demos else None))
     return {key: torch.cat([p[key] for p in parts]) for key in FIELDS}

@@ -113,6 +113,12 @@ class DemoResetMixin:
         A method, so a CPU worker answers it through `call` instead of raising, which ends the worker."""
         return getattr(self, name, default)
 
+    def obs_columns(self) -> dict:
+        """Columns of each leaf of the flat state observation ("extra/goal_pos" -> range(26, 29))."""
+        from aced_maniskill.goals import obs_columns
+
+        return obs_columns(self._get_obs_state_dict(self.get_info()))
+
     @property
     def curriculum_stages(self) -> Optional[torch.Tensor]:
         return None if self._demos is None else self._stages

@@ -174,6 +174,9 @@ class CpuVectorEnv(_StageCache):
         task has none (get_attr would raise in every worker, and a worker that raises exits)."""
         return self.envs.call("task_attr", name, default)[0]
 
+    def obs_columns(self) -> dict:
+        return self.envs.call("obs_columns")[0]
+
     def _push_stages(self, stages: np.ndarray) -> None:
         self.envs.set_attr("curriculum_stages", [int(s) for s in stages])
 
@@ -248,6 +251,9 @@ class GpuVectorEnv(_StageCache):
 
     def task_attr(self, name: str, default=None):
         return getattr(self.base, name, default)
+
+    def obs_columns(self) -> dict:
+        return self.base.obs_columns()
 
     def _push_stages(self, stages: np.ndarray) -> None:
         self.base.set_curriculum_stages(torch.as_tensor(stages, device=self.device))

@@ -5,9 +5,11 @@
 
 Each batch draws --demo-ratio of its transitions from a fixed buffer of the demo transitions
 (`--no-demo-replay` turns that off), the rest from the online buffer. With `--keep-curriculum-replay`
-the transitions collected until every worker is on normal resets join that fixed buffer and the online
-buffer starts again empty (RFCL's second stage). `--no-aced` trains from the task's own initial states only. Success terminations are not bootstrapped; time-limit truncations
-are, from the true final observation.
+the transitions collected until every worker is on normal resets join that fixed buffer and the
+online buffer starts again empty (RFCL's second stage). `--her-ratio` relabels goals in hindsight
+(HER's 'future' strategy) on tasks with a goal layout. `--no-aced` trains from the task's own
+initial states only. Success terminations are not bootstrapped; time-limit truncations are, from
+the true final observation.
 """
 
 import json
@@ -27,6 +29,7 @@ from aced_maniskill.config import check_args, curriculum_workers, forward_curric
 from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
+from aced_maniskill.goals import GoalLayout, HindsightRelabeller, goal_spec, require_goal_spec
 from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
 from aced_maniskill.runs import (
     StopRequest, converged_at, end_run, make_run_dir, note_resume, rng_state, save_checkpoint, set_rng_state,
@@ -80,6 +83,11 @@ class Args:
     """fraction of each batch drawn from the demo buffer"""
     demo_ratio_after: Optional[float] = None
     """fraction of each batch from the offline buffer once every worker is on normal resets (default: --demo-ratio)"""
+    her_ratio: float = 0.0
+    """fraction of the online transitions of each batch relabelled with a goal achieved later in their episode
+    (HER's 'future'; 0.8 is the HER paper's k = 4); needs a task with a goal layout"""
+    her_demos: bool = False
+    """relabel the demo transitions too (at --her-ratio)"""
     keep_curriculum_replay: bool = False
     """when every worker is on normal resets, the online transitions so far join the demos in the fixed offline
     buffer and the online buffer starts again empty (RFCL's second stage)"""
@@ -200,6 +208,14 @@ def resolve_defaults(args: Args) -> Args:
             raise UsageError(f"{flag} must lie in [0, 1), got {ratio}")
     if args.keep_curriculum_replay and not args.aced:
         raise UsageError("--keep-curriculum-replay keeps what the reverse curriculum collected: drop --no-aced")
+    if not 0 <= args.her_ratio < 1:
+        raise UsageError(f"--her-ratio must lie in [0, 1), got {args.her_ratio}")
+    if args.her_ratio:
+        require_goal_spec(args.env_id)
+    if args.her_demos and not (args.her_ratio and args.demo_replay):
+        raise UsageError("--her-demos relabels the demo transitions in replay: give --her-ratio, and keep --demo-replay")
+    if args.her_demos and args.keep_curriculum_replay:
+        raise UsageError("--her-demos with --keep-curriculum-replay: the kept buffer has no episode records to relabel from")
     args.demo_ratio_after = args.demo_ratio if args.demo_ratio_after is None else args.demo_ratio_after
     args.run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.algo}__{args.seed}__{int(time.time())}"
     return args
@@ -471,7 +487,12 @@ def main(args: Args):
                                       num_workers=args.curriculum_workers) if args.aced else None
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device)
     # The fixed part of every batch: the demo transitions, joined by the curriculum's with --keep-curriculum-replay.
-    offline_rb = ReplayBuffer.from_transitions(demos.transitions(), device) if args.demo_replay else None
+    offline_rb = None
+    if args.demo_replay:
+        offline_rb = (ReplayBuffer.from_episodes(demos.transitions(), (demos.num_states - 1).tolist(), device)
+                      if args.her_demos else ReplayBuffer.from_transitions(demos.transitions(), device))
+    relabel = HindsightRelabeller(GoalLayout(goal_spec(args.env_id), eval_envs.obs_columns(),
+                                             eval_envs.task_attr("goal_thresh")), args.her_ratio) if args.her_ratio else None
     summary = dict(args=asdict(args), algo=args.algo, demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
                    goal_thresh=eval_envs.task_attr("goal_thresh"),
@@ -500,6 +521,7 @@ def main(args: Args):
             forward.load_state_dict(ckpt["forward"])
         if ckpt.get("buffer") is not None:
             rb.load_state_dict(ckpt["buffer"])
+            rb.end_episodes()  # the envs start new episodes
         if ckpt.get("offline") is not None:
             offline_rb = ReplayBuffer(ckpt["offline"]["capacity"], obs_dim, action_dim, device)
             offline_rb.load_state_dict(ckpt["offline"])
@@ -544,12 +566,14 @@ def main(args: Args):
                     update_credit += args.utd * args.num_envs
                     t0 = time.time()
                     while update_credit >= 1:
-                        stats = learner.update(sample_mixed(rb, offline_rb, args.batch_size, ratio))
+                        stats = learner.update(sample_mixed(rb, offline_rb, args.batch_size, ratio, relabel=relabel,
+                                                              relabel_demos=args.her_demos))
                         update_credit -= 1
                     update_time += time.time() - t0
                 out = envs.step_wait()
                 final_obs = out.final_obs.to(device)
-                rb.add(obs, action, out.reward.to(device), final_obs, out.terminated.to(device))
+                rb.add(obs, action, out.reward.to(device), final_obs, out.terminated.to(device),
+                       done=(out.terminated | out.truncated).to(device))
                 if obs_norm == "running":
                     normalizer.update(final_obs)
                 tracker.observe(out)

@@ -5,6 +5,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from aced_maniskill.goals import GoalSpec
 from aced_maniskill.reset_hook import with_demo_resets
 from aced_maniskill.tasks.binary_cube_env import SPAWN_HALF_SIZE, BinaryCubeEnv
 
@@ -37,6 +38,7 @@ class PickCubeBinaryEnv(BinaryCubeEnv):
     """
 
     max_dense_reward = 4.0
+    goal_spec = GoalSpec(achieved=("extra/obj_pose",), desired=("extra/goal_pos",), to_goal=("extra/obj_to_goal_pos",))
     max_goal_height = 0.3
     # Probability that the goal lies on the table rather than in the air.
     goal_on_table_prob = 0.5

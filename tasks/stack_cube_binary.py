@@ -5,8 +5,9 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from aced_maniskill.goals import GoalSpec
 from aced_maniskill.reset_hook import with_demo_resets
-from aced_maniskill.tasks.binary_cube_env import BinaryCubeEnv
+from aced_maniskill.tasks.binary_cube_env import CUBE_HALF_SIZE, BinaryCubeEnv
 
 
 @register_env("StackCubeBinary-v1", max_episode_steps=100)
@@ -39,6 +40,10 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
     """
 
     max_dense_reward = 7.0
+    # The top goal sits one cube above the base goal: a goal relabelled from achieved positions keeps that.
+    goal_spec = GoalSpec(achieved=("extra/base_pose", "extra/top_pose"), desired=("extra/base_goal_pos", "extra/top_goal_pos"),
+                         to_goal=("extra/base_to_goal_pos", "extra/top_to_goal_pos"),
+                         offsets=((0.0, 0.0, 0.0), (0.0, 0.0, 2 * CUBE_HALF_SIZE)))
 
     def _load_scene(self, options: dict):
         self._load_table()
