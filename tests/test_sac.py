@@ -149,6 +149,12 @@ def test_resume_continues_at_the_same_step_stages_and_buffer(sac_pick_run, pick_
     assert second["global_step"] == 768 and second["buffer"]["size"] == 768
     # The buffer carried over: its first 512 transitions are the first run's.
     assert torch.equal(second["buffer"]["data"]["obs"][:512], first["buffer"]["data"]["obs"])
+    # The buffer's episode records carried over too, and the envs' fresh episodes after the resume are new
+    # ones (HER never relabels across the restart): transitions 512, 513 are step 0 of episodes not seen before.
+    episodes = second["buffer"]["episodes"]
+    assert torch.equal(episodes["episode"][:512], first["buffer"]["episodes"]["episode"])
+    assert episodes["step"][512:514].tolist() == [0, 0]
+    assert not set(episodes["episode"][512:514].tolist()) & set(episodes["episode"][:512].tolist())
     # The optimisers carried on: Adam's step counts are the first leg's plus the second's updates.
     for name in ("q_optimizer", "actor_optimizer", "alpha_optimizer"):
         steps = [float(s["step"]) for s in second[name]["state"].values()]

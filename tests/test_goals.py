@@ -1,0 +1,239 @@
+"""Goal layouts and hindsight relabelling (HER): the success function on the observation's goal
+columns is each task's own, relabelled goals come from later steps of the same episode only, and
+relabelled rewards are the success function's."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from aced_maniskill.errors import UsageError
+from aced_maniskill.expert import StraightLineExpert
+from aced_maniskill.goals import GoalLayout, HindsightRelabeller, require_goal_spec
+from aced_maniskill.replay import ReplayBuffer, sample_mixed
+from conftest import SAC_SMOKE, make_env, script, train, usage_error
+
+GOAL_TASKS = ["PickCubeBinary-v1", "StackCubeBinary-v1", "PickCube-v1"]
+
+
+def episode_records(env, layout, seed, policy, steps):
+    """Per step of one episode: (success on the goal columns, the task's own success, info)."""
+    obs, _ = env.reset(seed=seed)
+    out = []
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        out.append((bool(layout.success(layout.achieved(obs), layout.desired(obs), obs)), bool(info["success"]), info))
+        if terminated or truncated:
+            break
+    return out
+
+
+@pytest.mark.parametrize("env_id", GOAL_TASKS)
+def test_success_on_the_goal_columns_is_the_tasks_own(env_id):
+    kwargs = dict(goal_thresh=0.05) if env_id == "PickCubeBinary-v1" else {}  # the layout reads the env's threshold
+    env = make_env(env_id, control_mode="pd_ee_delta_pos", **kwargs)
+    env.reset(seed=0)
+    layout = GoalLayout.of_env(env)
+    gen = torch.Generator().manual_seed(0)
+    records = []
+    for seed in range(2):  # the expert: episodes that succeed
+        env.reset(seed=seed)
+        expert = StraightLineExpert.for_env(env.unwrapped)
+        records += episode_records(env, layout, seed, lambda obs: expert.act(), 120)
+    for seed in range(2):  # random actions: episodes that fail
+        records += episode_records(env, layout, 100 + seed, lambda obs: torch.rand(1, 4, generator=gen) * 2 - 1, 30)
+    ours, theirs = [r[0] for r in records], [r[1] for r in records]
+    assert ours == theirs and any(theirs) and not all(theirs)
+    if env_id == "PickCube-v1":  # placed while the arm still moves is not a success, on either side
+        assert any(bool(info["is_obj_placed"]) and not bool(info["success"]) for _, _, info in records)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ["PickCubeBinary-v1", "StackCubeBinary-v1"])
+def test_an_observation_with_another_goal_is_the_envs_own_with_that_goal(env_id):
+    from mani_skill.utils.structs.pose import Pose
+
+    env = make_env(env_id)
+    obs, _ = env.reset(seed=3)
+    base, layout = env.unwrapped, GoalLayout.of_env(env)
+    goal = layout.goal_from_achieved(layout.achieved(obs)) + torch.tensor([0.03, -0.02, 0.05]).repeat(layout.num_goals)
+    sites = [base.goal_site] if env_id == "PickCubeBinary-v1" else [base.base_goal, base.top_goal]
+    for k, site in enumerate(sites):
+        site.set_pose(Pose.create_from_pq(goal[:, 3 * k: 3 * k + 3]))
+    torch.testing.assert_close(layout.with_goal(obs, goal), base.get_obs(), atol=1e-6, rtol=0)
+    env.close()
+
+
+def test_stack_goals_from_achieved_keep_the_top_goal_one_cube_above_the_base_goal():
+    env = make_env("StackCubeBinary-v1")
+    obs, _ = env.reset(seed=0)
+    layout = GoalLayout.of_env(env)
+    goal = layout.goal_from_achieved(torch.tensor([[0.1, 0.2, 0.3, 9.0, 9.0, 9.0]]))
+    assert goal[0].tolist() == pytest.approx([0.1, 0.2, 0.3, 0.1, 0.2, 0.34])
+    env.close()
+
+
+def test_a_task_without_a_goal_layout_is_refused():
+    with pytest.raises(UsageError, match="PushCube-v1 has no goal layout"):
+        require_goal_spec("PushCube-v1")
+
+
+def fill(buf, lengths_per_env, steps):
+    """`steps` adds of one transition per env; env e's episodes have the lengths lengths_per_env[e]
+    (cycled). obs = (env, episode number of that env, step in it); returns the ground truth."""
+    num_envs = len(lengths_per_env)
+    episode, t = [0] * num_envs, [0] * num_envs
+    for _ in range(steps):
+        obs = torch.tensor([[e, episode[e], t[e]] for e in range(num_envs)], dtype=torch.float32)
+        done = torch.tensor([t[e] + 1 == lengths_per_env[e][episode[e] % len(lengths_per_env[e])] for e in range(num_envs)])
+        buf.add(obs, torch.zeros(num_envs, 2), torch.zeros(num_envs), obs + 0.5, torch.zeros(num_envs, dtype=torch.bool),
+                done=done)
+        for e in range(num_envs):
+            episode[e], t[e] = (episode[e] + 1, 0) if done[e] else (episode[e], t[e] + 1)
+
+
+def test_future_goals_come_from_a_later_step_of_the_same_episode_only():
+    buf = ReplayBuffer(50, 3, 2)
+    fill(buf, [[4, 3, 5], [2, 6], [7, 1, 1]], 40)  # 120 transitions through 50 slots: wrapped; episodes end apart
+    gen = torch.Generator().manual_seed(0)
+    idx = buf.sample_indices(5000, gen)
+    later = buf.future_indices(idx, gen)
+    a, b = buf.data["obs"][idx], buf.data["obs"][later]
+    assert torch.equal(a[:, :2], b[:, :2])  # the same env's same episode
+    assert (b[:, 2] >= a[:, 2]).all() and (b[:, 2] > a[:, 2]).any()
+    # Every stored later step of the episode is reachable, uniformly: a transition at step 0 of a
+    # 7-step episode whose 7 steps are all stored.
+    start = ((buf.data["obs"][:, 0] == 2) & (buf.data["obs"][:, 2] == 0) & (buf.data["obs"][:, 1] == 9)).nonzero().flatten()
+    assert len(start) == 1
+    draws = buf.data["obs"][buf.future_indices(start.repeat(7000), gen), 2].long()
+    counts = np.bincount(draws.numpy(), minlength=7)
+    assert len(counts) == 7 and stats.chisquare(counts).pvalue > 1e-3
+
+
+def test_the_running_episode_offers_only_its_steps_so_far_and_a_resume_starts_new_episodes():
+    buf = ReplayBuffer(100, 3, 2)
+    fill(buf, [[50], [50]], 6)  # two episodes still running at step 5
+    idx = torch.arange(len(buf))
+    assert torch.equal(buf.data["obs"][buf.future_indices(idx)][:, 1], buf.data["obs"][idx][:, 1])
+    assert buf.data["obs"][buf.future_indices(idx.repeat(50))][:, 2].max() == 5
+    other = ReplayBuffer(100, 3, 2)
+    other.load_state_dict(buf.state_dict())
+    other.end_episodes()  # the resumed envs reset: what comes next is another episode
+    fill(other, [[50], [50]], 3)
+    old = torch.arange(12)
+    assert other.data["obs"][other.future_indices(old.repeat(50))][:, 2].max() == 5
+    new = torch.arange(12, 18)
+    assert (other.future_indices(new.repeat(50)) >= 12).all()
+
+
+def test_demo_episodes_stored_one_after_another_relabel_within_each_demo():
+    ids = torch.arange(9, dtype=torch.float32)
+    demo = torch.tensor([0, 0, 0, 0, 1, 1, 2, 2, 2], dtype=torch.float32)
+    obs = torch.stack([demo, ids, ids], 1)
+    buf = ReplayBuffer.from_episodes(dict(obs=obs, actions=torch.zeros(9, 2), rewards=torch.zeros(9), next_obs=obs,
+                                          terminated=torch.zeros(9, dtype=torch.bool)), [4, 2, 3])
+    idx = torch.arange(9).repeat(100)
+    later = buf.future_indices(idx, torch.Generator().manual_seed(1))
+    assert torch.equal(obs[later, 0], obs[idx, 0]) and (later >= idx).all()
+    assert set(later[idx == 0].tolist()) == {0, 1, 2, 3}
+    with pytest.raises(ValueError, match="sum to 8"):
+        ReplayBuffer.from_episodes(dict(obs=obs, actions=torch.zeros(9, 2), rewards=torch.zeros(9), next_obs=obs,
+                                        terminated=torch.zeros(9, dtype=torch.bool)), [4, 4])
+
+
+@pytest.fixture(scope="module")
+def pick_episode_buffer():
+    """Real PickCubeBinary-v1 transitions (the expert's, so some end in success), as the trainer stores them."""
+    env = make_env("PickCubeBinary-v1", control_mode="pd_ee_delta_pos")
+    env.reset(seed=0)
+    layout = GoalLayout.of_env(env)
+    buf = ReplayBuffer(1000, 42, 4)
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        expert = StraightLineExpert.for_env(env.unwrapped)
+        for _ in range(50):
+            action = expert.act()
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            buf.add(obs, action, reward.float(), next_obs, terminated, done=terminated | truncated)
+            obs = next_obs
+            if terminated or truncated:
+                break
+    env.close()
+    return buf, layout
+
+
+def test_relabelled_rewards_are_the_success_function_on_the_relabelled_goal(pick_episode_buffer):
+    buf, layout = pick_episode_buffer
+    gen = torch.Generator().manual_seed(0)
+    batch = buf.sample(4000, gen, HindsightRelabeller(layout, 0.8))
+    chosen = batch["relabelled"]
+    assert abs(chosen.float().mean().item() - 0.8) < 0.03
+    goal = layout.desired(batch["next_obs"])
+    success = layout.success(layout.achieved(batch["next_obs"]), goal, batch["next_obs"])
+    assert torch.equal(batch["rewards"][chosen], success[chosen].float())
+    assert torch.equal(batch["terminated"][chosen], success[chosen])
+    # The same goal in obs and next obs, and the goal vectors match it.
+    assert torch.equal(layout.desired(batch["obs"]), goal)
+    torch.testing.assert_close(batch["obs"][:, layout.to_goal_cols], goal - layout.achieved(batch["obs"]))
+    # Relabelled with achieved goals, many more transitions succeed than under the true goals;
+    # the rows not chosen are untouched.
+    assert success[chosen].float().mean() > 3 * batch["rewards"][~chosen].mean()
+    untouched = buf.sample(100, torch.Generator().manual_seed(5), HindsightRelabeller(layout, 0.0))
+    again = buf.sample(100, torch.Generator().manual_seed(5))
+    for key in again:
+        assert torch.equal(untouched[key], again[key]), key
+
+
+def test_relabelled_goals_are_achieved_goals_of_the_same_episode(pick_episode_buffer):
+    buf, layout = pick_episode_buffer
+    idx = buf.sample_indices(500, torch.Generator().manual_seed(2))
+    batch = {key: value[idx] for key, value in buf.data.items()}
+    relabelled = HindsightRelabeller(layout, 0.999)(buf, idx, batch, torch.Generator().manual_seed(3))
+    goals = layout.desired(relabelled["obs"])[relabelled["relabelled"]]
+    rows = relabelled["relabelled"].nonzero().flatten()
+    achieved = layout.achieved(buf.data["next_obs"])
+    for row, goal in zip(rows.tolist(), goals):
+        same = (buf.episode == buf.episode[idx[row]]) & (buf.step >= buf.step[idx[row]])
+        assert (achieved[same] == goal).all(dim=1).any()
+
+
+def test_mixed_batches_relabel_demo_transitions_only_when_asked(pick_episode_buffer):
+    buf, layout = pick_episode_buffer
+    demos = ReplayBuffer.from_episodes({k: v[:20] for k, v in buf.transitions().items()}, [20])  # one episode
+    demo_goal = layout.desired(demos.data["obs"][:1])
+    relabel = HindsightRelabeller(layout, 0.999)
+    gen = torch.Generator().manual_seed(0)
+    plain = sample_mixed(buf, demos, 64, 0.5, gen, relabel=relabel)
+    both = sample_mixed(buf, demos, 64, 0.5, gen, relabel=relabel, relabel_demos=True)
+    assert (layout.desired(plain["obs"][32:]) == demo_goal).all()  # the demo half keeps its goal
+    assert not (layout.desired(both["obs"][32:]) == demo_goal).all(dim=1).all()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--her-ratio", 1.0], "--her-ratio must lie in [0, 1), got 1.0"),
+    (["--her-ratio", 0.8, "--env-id", "PushCube-v1"], "PushCube-v1 has no goal layout"),
+    (["--her-demos"], "--her-demos relabels the demo transitions in replay: give --her-ratio"),
+])
+def test_bad_her_settings_are_refused_before_any_work(args, message, tmp_path):
+    assert message in usage_error("sac_aced", *args, "--runs-dir", tmp_path)
+    assert not any(tmp_path.iterdir())
+
+
+def test_her_baseline_trains_on_relabelled_rewards(tmp_path, monkeypatch):
+    """The paper's HER baseline (no demos, no ACED): the learner's online batches carry the relabelled
+    successes that random play from the task's own starts almost never reaches."""
+    sac_aced = script("sac_aced")
+    rewards = []
+    update = sac_aced.Learner.update
+    monkeypatch.setattr(sac_aced.Learner, "update", lambda self, batch: rewards.append(batch["rewards"].mean().item())
+                        or update(self, batch))
+    common = ["--no-aced", "--no-demo-replay", "--runs-dir", tmp_path, *SAC_SMOKE, "--steps-per-iteration", 128,
+              "--learning-starts", 128, "--total-timesteps", 256, "--eval-every", 2]
+    train("sac_aced", *common, "--run-name", "her", "--her-ratio", 0.8)
+    with_her, rewards[:] = list(rewards), []
+    train("sac_aced", *common, "--run-name", "plain")
+    assert len(with_her) == len(rewards) > 0
+    assert np.mean(with_her) > 0.2 and np.mean(rewards) < 0.05
+    assert json.loads((tmp_path / "her" / "summary.json").read_text())["args"]["her_ratio"] == 0.8
