@@ -54,6 +54,17 @@ def require_goal_spec(env_id: str) -> GoalSpec:
     return spec
 
 
+def require_fresh_goals(env_id: str) -> None:
+    """Fresh goals at demo-state resets need the task's own goal sampler and a goal layout (the recorded
+    observation gets the new goal written in)."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    entry = REGISTERED_ENVS.get(env_id)
+    if entry is None or not hasattr(entry.cls, "resample_goal") or goal_spec(env_id) is None:
+        raise UsageError(f"{env_id} cannot draw a fresh goal for a demo state (no resample_goal method and goal "
+                         f"layout): drop --resample-goal")
+
+
 def obs_columns(state_dict: dict, prefix: str = "") -> dict[str, range]:
     """Columns of each leaf in the flat observation, in ManiSkill's flattening order (dict order,
     each leaf flattened to [B, -1])."""

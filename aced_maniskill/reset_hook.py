@@ -131,6 +131,7 @@ class DemoResetMixin:
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         self._pending_demo_obs = None
         self._episode_stage[env_idx] = NORMAL_STAGE
+        self._episode_fresh_goal[env_idx] = False
         if self._demos is None:
             super()._initialize_episode(env_idx, options)
             return
@@ -161,6 +162,40 @@ class DemoResetMixin:
         # until a sim step. Demos without observations get the task's own observation of the state.
         if self._demos.obs is not None:
             self._pending_demo_obs = (env_ids, self._demos.obs_at(flat))
+        if self.resample_goal_prob > 0:
+            self._fresh_goals(env_ids)
+
+    resample_goal_prob = 0.0  # chance that an env reset to a demo state gets a fresh goal
+
+    def set_resample_goal_prob(self, prob: float) -> None:
+        if prob > 0 and not hasattr(self, "resample_goal"):
+            raise ValueError(f"{self.spec.id} cannot draw a fresh goal (it has no resample_goal method)")
+        self.resample_goal_prob = float(prob)
+
+    def _fresh_goals(self, env_ids: torch.Tensor) -> None:
+        """With probability resample_goal_prob per env (its episode RNG, so the start stays a function of
+        the seed), a new goal from the task's own distribution; the observation gets it too."""
+        from aced_maniskill.goals import GoalLayout, goal_spec
+
+        draws = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (1,))
+        fresh = torch.as_tensor(draws, device=self.device).reshape(-1) < self.resample_goal_prob
+        ids = env_ids[fresh]
+        self._episode_fresh_goal[ids] = True
+        if len(ids) == 0:
+            return
+        mask = self.scene._reset_mask.clone()
+        self.scene._reset_mask[:] = False
+        self.scene._reset_mask[ids] = True
+        goals = self.resample_goal(ids)
+        self.scene._reset_mask = mask
+        if self._pending_demo_obs is not None:  # the recorded observation, with the new goal written in
+            if getattr(self, "_goal_layout", None) is None:
+                self._goal_layout = GoalLayout(goal_spec(self.spec.id), self.obs_columns(), float(self.goal_thresh))
+            obs_ids, demo_obs = self._pending_demo_obs
+            demo_obs = demo_obs.clone()
+            rows = fresh.nonzero().flatten()
+            demo_obs[rows] = self._goal_layout.with_goal(demo_obs[rows], goals)
+            self._pending_demo_obs = (obs_ids, demo_obs)
 
     def _take_start_seeds(self, seed, options) -> Optional[int]:
         """Which envs of this reset start from a pushed start seed: noted per env (info["start_seed"])
@@ -214,6 +249,7 @@ class DemoResetMixin:
         # start seed it was given (-1: none), so the forward curriculum can score that seed.
         info["curriculum_stage"] = self._episode_stage.clone()
         info["start_seed"] = self._episode_start_seed.clone()
+        info["fresh_goal"] = self._episode_fresh_goal.clone()
         return info
 
     def _load_scene(self, options: dict):
@@ -222,6 +258,7 @@ class DemoResetMixin:
         self._episode_start_seed = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
         self._next_start_seeds = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
         self._pending_demo_obs = None
+        self._episode_fresh_goal = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
 
 
 def with_demo_resets(task_cls: type) -> type:

@@ -169,6 +169,9 @@ class CpuVectorEnv(_StageCache):
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.envs.call("load_curriculum_demos", path, num_demos, c_max)
 
+    def set_resample_goal_prob(self, prob: float) -> None:
+        self.envs.call("set_resample_goal_prob", prob)
+
     def task_attr(self, name: str, default=None):
         """An attribute of the task in the first worker (e.g. goal_thresh), or `default` where the
         task has none (get_attr would raise in every worker, and a worker that raises exits)."""
@@ -248,6 +251,9 @@ class GpuVectorEnv(_StageCache):
 
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.base.load_curriculum_demos(path, num_demos, c_max)
+
+    def set_resample_goal_prob(self, prob: float) -> None:
+        self.base.set_resample_goal_prob(prob)
 
     def task_attr(self, name: str, default=None):
         return getattr(self.base, name, default)

@@ -29,7 +29,7 @@ from aced_maniskill.config import check_args, curriculum_workers, forward_curric
 from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
-from aced_maniskill.goals import GoalLayout, HindsightRelabeller, goal_spec, require_goal_spec
+from aced_maniskill.goals import GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_goal_spec
 from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
 from aced_maniskill.runs import (
     StopRequest, converged_at, end_run, make_run_dir, note_resume, rng_state, save_checkpoint, set_rng_state,
@@ -88,6 +88,8 @@ class Args:
     (HER's 'future'; 0.8 is the HER paper's k = 4); needs a task with a goal layout"""
     her_demos: bool = False
     """relabel the demo transitions too (at --her-ratio)"""
+    resample_goal: float = 0.0
+    """chance that an env reset to a demo state gets a fresh goal from the task's own distribution"""
     keep_curriculum_replay: bool = False
     """when every worker is on normal resets, the online transitions so far join the demos in the fixed offline
     buffer and the online buffer starts again empty (RFCL's second stage)"""
@@ -212,6 +214,12 @@ def resolve_defaults(args: Args) -> Args:
         raise UsageError(f"--her-ratio must lie in [0, 1), got {args.her_ratio}")
     if args.her_ratio:
         require_goal_spec(args.env_id)
+    if not 0 <= args.resample_goal <= 1:
+        raise UsageError(f"--resample-goal is a probability: it must lie in [0, 1], got {args.resample_goal}")
+    if args.resample_goal:
+        if not args.aced:
+            raise UsageError("--resample-goal changes the goals of demo-state resets: drop --no-aced")
+        require_fresh_goals(args.env_id)
     if args.her_demos and not (args.her_ratio and args.demo_replay):
         raise UsageError("--her-demos relabels the demo transitions in replay: give --her-ratio, and keep --demo-replay")
     if args.her_demos and args.keep_curriculum_replay:
@@ -511,6 +519,8 @@ def main(args: Args):
     envs = make_env(args, args.num_envs, args.seed, train=True)
     if args.aced:
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
+        if args.resample_goal:
+            envs.set_resample_goal_prob(args.resample_goal)
     tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start)
 
     if ckpt is not None:

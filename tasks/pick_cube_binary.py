@@ -59,6 +59,11 @@ class PickCubeBinaryEnv(BinaryCubeEnv):
             xyz[:, 2] = self.cube_half_size
             self.cube.set_pose(self._random_yaw_pose(env_idx, xyz))
 
+            self.goal_site.set_pose(Pose.create_from_pq(self._sample_goal(env_idx, xyz)))
+
+    def _sample_goal(self, env_idx: torch.Tensor, cube_xyz: torch.Tensor) -> torch.Tensor:
+        with torch.device(self.device):
+            b = len(env_idx)
             goal = torch.zeros((b, 3))
             goal[:, :2] = self._uniform(env_idx, 2, low=-SPAWN_HALF_SIZE, high=SPAWN_HALF_SIZE)
             in_air = self._uniform(env_idx) >= self.goal_on_table_prob
@@ -68,9 +73,16 @@ class PickCubeBinaryEnv(BinaryCubeEnv):
             # Redraw the xy of goals that would start solved (a fixed number of batched tries).
             redraws = self._uniform(env_idx, self.goal_resample_tries, 2, low=-SPAWN_HALF_SIZE, high=SPAWN_HALF_SIZE)
             for k in range(self.goal_resample_tries):
-                solved = torch.linalg.norm(goal - xyz, axis=1) <= 2 * self.goal_thresh
+                solved = torch.linalg.norm(goal - cube_xyz, axis=1) <= 2 * self.goal_thresh
                 goal[:, :2] = torch.where(solved[:, None], redraws[:, k], goal[:, :2])
-            self.goal_site.set_pose(Pose.create_from_pq(goal))
+            return goal
+
+    def resample_goal(self, env_idx: torch.Tensor) -> torch.Tensor:
+        """A new goal from the task's own distribution for the cube where it is now (envs in the reset
+        mask); returns it (the desired goal of `goal_spec`)."""
+        goal = self._sample_goal(env_idx, self.cube.pose.p[env_idx])
+        self.goal_site.set_pose(Pose.create_from_pq(goal))
+        return goal
 
     def evaluate(self):
         obj_to_goal_dist = torch.linalg.norm(self.goal_site.pose.p - self.cube.pose.p, axis=1)

@@ -7,7 +7,7 @@ from mani_skill.utils.structs.pose import Pose
 
 from aced_maniskill.goals import GoalSpec
 from aced_maniskill.reset_hook import with_demo_resets
-from aced_maniskill.tasks.binary_cube_env import CUBE_HALF_SIZE, BinaryCubeEnv
+from aced_maniskill.tasks.binary_cube_env import CUBE_HALF_SIZE, SPAWN_HALF_SIZE, BinaryCubeEnv
 
 
 @register_env("StackCubeBinary-v1", max_episode_steps=100)
@@ -67,9 +67,29 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
             xyz[:, :2] = top_xy
             self.top_cube.set_pose(self._random_yaw_pose(env_idx, xyz.clone()))
             xyz[:, :2] = goal_xy
-            self.base_goal.set_pose(Pose.create_from_pq(xyz.clone()))
-            xyz[:, 2] += 2 * self.cube_half_size
-            self.top_goal.set_pose(Pose.create_from_pq(xyz))
+            self._set_goals(xyz)
+
+    def _set_goals(self, base_goal: torch.Tensor) -> torch.Tensor:
+        """The base goal there and the top goal one cube above it; returns both (goal_spec's desired goal)."""
+        top = base_goal + torch.tensor([0.0, 0.0, 2 * self.cube_half_size], device=base_goal.device)
+        self.base_goal.set_pose(Pose.create_from_pq(base_goal.clone()))
+        self.top_goal.set_pose(Pose.create_from_pq(top))
+        return torch.cat([base_goal, top], dim=1)
+
+    def resample_goal(self, env_idx: torch.Tensor, trials: int = 100) -> torch.Tensor:
+        """A new base goal (and the top goal above it) from the task's own distribution, apart from where
+        both cubes are now (envs in the reset mask): per env the first of `trials` draws that fits.
+        Returns both (the desired goal of `goal_spec`)."""
+        with torch.device(self.device):
+            radius = self.cube_half_size * 2**0.5 + 0.005
+            candidates = self._uniform(env_idx, trials, 2, low=-SPAWN_HALF_SIZE, high=SPAWN_HALF_SIZE)
+            fits = torch.ones(candidates.shape[:2], dtype=torch.bool)
+            for cube in (self.base_cube, self.top_cube):
+                fits &= torch.linalg.norm(candidates - cube.pose.p[env_idx, None, :2], dim=-1) > 2 * radius
+            fits[:, -1] = True
+            xyz = torch.full((len(env_idx), 3), self.cube_half_size)
+            xyz[:, :2] = candidates[torch.arange(len(env_idx)), fits.float().argmax(1)]
+            return self._set_goals(xyz)
 
     def evaluate(self):
         base_to_goal_dist = torch.linalg.norm(self.base_goal.pose.p - self.base_cube.pose.p, axis=1)
