@@ -222,18 +222,18 @@ def test_bad_her_settings_are_refused_before_any_work(args, message, tmp_path):
 
 
 def test_her_baseline_trains_on_relabelled_rewards(tmp_path, monkeypatch):
-    """The paper's HER baseline (no demos, no ACED): the learner's online batches carry the relabelled
-    successes that random play from the task's own starts almost never reaches."""
+    """The paper's HER baseline (no demos, no ACED): the learner's batches carry the relabelled
+    successes that random play from the task's own starts almost never reaches (the replay buffer's
+    own rewards)."""
     sac_aced = script("sac_aced")
     rewards = []
     update = sac_aced.Learner.update
     monkeypatch.setattr(sac_aced.Learner, "update", lambda self, batch: rewards.append(batch["rewards"].mean().item())
                         or update(self, batch))
-    common = ["--no-aced", "--no-demo-replay", "--runs-dir", tmp_path, *SAC_SMOKE, "--steps-per-iteration", 128,
-              "--learning-starts", 128, "--total-timesteps", 256, "--eval-every", 2]
-    train("sac_aced", *common, "--run-name", "her", "--her-ratio", 0.8)
-    with_her, rewards[:] = list(rewards), []
-    train("sac_aced", *common, "--run-name", "plain")
-    assert len(with_her) == len(rewards) > 0
-    assert np.mean(with_her) > 0.2 and np.mean(rewards) < 0.05
+    train("sac_aced", "--no-aced", "--no-demo-replay", "--runs-dir", tmp_path, "--run-name", "her", *SAC_SMOKE,
+          "--steps-per-iteration", 128, "--learning-starts", 128, "--total-timesteps", 256, "--eval-every", 2,
+          "--her-ratio", 0.8, "--save-buffer")
+    stored = torch.load(tmp_path / "her" / "checkpoint.pt", weights_only=False)["buffer"]["data"]["rewards"]
+    assert len(rewards) > 0 and len(stored) == 256
+    assert np.mean(rewards) > 0.2 and stored.mean().item() < 0.05
     assert json.loads((tmp_path / "her" / "summary.json").read_text())["args"]["her_ratio"] == 0.8

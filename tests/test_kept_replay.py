@@ -43,9 +43,9 @@ def kept_run(pick_demos, tmp_path_factory, monkeypatch_module):
     runs = tmp_path_factory.mktemp("kept")
     calls = []
 
-    def recording(online, offline, batch_size, ratio, generator=None):
+    def recording(online, offline, batch_size, ratio, *args, **kwargs):
         calls.append((len(online), len(offline), ratio))
-        return sample_mixed(online, offline, batch_size, ratio, generator)
+        return sample_mixed(online, offline, batch_size, ratio, *args, **kwargs)
 
     sample_mixed = sac_aced.sample_mixed
     monkeypatch_module.setattr(sac_aced, "sample_mixed", recording)
