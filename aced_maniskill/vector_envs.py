@@ -90,6 +90,14 @@ class CpuEnvFactory:
     def __init__(self, env_id: str, seed: int, kwargs: dict, video_dir: Optional[str] = None):
         self.env_id, self.seed, self.kwargs, self.video_dir = env_id, seed, kwargs, video_dir
 
+    def worker_kwargs(self) -> dict:
+        kwargs = dict(self.kwargs)
+        if self.video_dir is not None:
+            kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
+        else:  # state observations need no renderer: skipping its set-up makes a worker ~1 s faster to start
+            kwargs.setdefault("render_backend", "none")
+        return kwargs
+
     def __call__(self):
         import signal
 
@@ -102,12 +110,9 @@ class CpuEnvFactory:
 
         torch.manual_seed(self.seed)
         np.random.seed(self.seed % 2**32)
-        kwargs = dict(self.kwargs)
-        if self.video_dir is not None:
-            kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
         from aced_maniskill.reset_hook import demo_reset_spec
 
-        env = gym.make(demo_reset_spec(self.env_id), **kwargs)
+        env = gym.make(demo_reset_spec(self.env_id), **self.worker_kwargs())
         # Every worker's ManiSkill RNG starts from the same seed (2022): seed each one on its own, or
         # their unseeded resets would draw identical start states.
         env.reset(seed=self.seed)
@@ -117,12 +122,49 @@ class CpuEnvFactory:
         return CPUGymWrapper(env)
 
 
+_SPACES: dict = {}  # per process: (env id, kwargs) -> what a stand-in env needs
+
+
+class _SpacesOnly(gym.Env):
+    """Stands in for the env gymnasium's AsyncVectorEnv builds in the calling process only to read
+    its spaces: a ManiSkill scene there costs about a second per vector env, and the factory's
+    per-worker set-up (seeds, signals) does not belong in the training process."""
+
+    def __init__(self, env_id: str, kwargs: dict):
+        key = (env_id, repr(sorted(kwargs.items())))
+        if key not in _SPACES:
+            from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+            from aced_maniskill.reset_hook import demo_reset_spec
+
+            env = CPUGymWrapper(gym.make(demo_reset_spec(env_id), **kwargs))
+            _SPACES[key] = (dict(env.metadata), env.render_mode, env.observation_space, env.action_space)
+            env.close()
+        self.metadata, self.render_mode, self.observation_space, self.action_space = _SPACES[key]
+
+
+class _SpacesFirst:
+    """The first env factory of a CpuVectorEnv: called here it gives the stand-in; pickled to the
+    worker it is the factory itself."""
+
+    def __init__(self, factory: CpuEnvFactory):
+        self.factory = factory
+
+    def __call__(self):
+        return _SpacesOnly(self.factory.env_id, self.factory.worker_kwargs())
+
+    def __reduce__(self):
+        f = self.factory
+        return CpuEnvFactory, (f.env_id, f.seed, f.kwargs, f.video_dir)
+
+
 class CpuVectorEnv(_StageCache):
     def __init__(self, env_id: str, num_envs: int, seed: int, kwargs: dict, autoreset: bool = True,
                  video_dir: Optional[str] = None):
         self.num_envs = num_envs
         self.device = torch.device("cpu")
         factories = [CpuEnvFactory(env_id, seed + i, kwargs, video_dir if i == 0 else None) for i in range(num_envs)]
+        factories[0] = _SpacesFirst(factories[0])
         mode = AutoresetMode.SAME_STEP if autoreset else AutoresetMode.DISABLED
         self.envs = AsyncVectorEnv(factories, context=worker_context(), autoreset_mode=mode)
         self.obs_dim = self.envs.single_observation_space.shape[0]
