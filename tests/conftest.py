@@ -78,6 +78,14 @@ def train(name, *argv) -> str:
     return out.getvalue()
 
 
+def read_events(run_dir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+
+
 def usage_error(name, *argv) -> str:
     """The one-line message of the usage error a command line must give."""
     from aced_maniskill.demos import DemoError
