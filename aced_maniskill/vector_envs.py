@@ -127,8 +127,7 @@ _SPACES: dict = {}  # per process: (env id, kwargs) -> what a stand-in env needs
 
 class _SpacesOnly(gym.Env):
     """Stands in for the env gymnasium's AsyncVectorEnv builds in the calling process only to read
-    its spaces: a ManiSkill scene there costs about a second per vector env, and the factory's
-    per-worker set-up (seeds, signals) does not belong in the training process."""
+    its spaces: a ManiSkill scene there costs about a second per vector env."""
 
     def __init__(self, env_id: str, kwargs: dict):
         key = (env_id, repr(sorted(kwargs.items())))
@@ -151,6 +150,10 @@ class _SpacesFirst:
         self.factory = factory
 
     def __call__(self):
+        # Building the first env here used to seed this process's torch and numpy RNGs as a worker's
+        # are seeded; a run's random streams (and the runs already made) depend on that, so it stays.
+        torch.manual_seed(self.factory.seed)
+        np.random.seed(self.factory.seed % 2**32)
         return _SpacesOnly(self.factory.env_id, self.factory.worker_kwargs())
 
     def __reduce__(self):
