@@ -60,10 +60,12 @@ def test_layout_is_maniskill_trajectory_format(pick_demos):
 def test_demos_deterministic_given_seed(pick_demos, demo_dir):
     path, _ = pick_demos
     again = demo_dir / "pick_again.h5"
-    # Another worker layout, same seed: identical demos.
-    train("generate_demos", "--env-id", "PickCubeBinary-v1", "--num-demos", 8, "--seed", 100, "--num-workers", 1,
+    # Another worker layout (1 worker, chunks of 3 and 1 instead of 2 workers, chunks of 5), same seed:
+    # the same first demos (episode seeds run in order from --seed).
+    train("generate_demos", "--env-id", "PickCubeBinary-v1", "--num-demos", 4, "--seed", 100, "--num-workers", 1,
           "--chunk-size", 3, "--out", again)
-    a, b = load_demos(path), load_demos(again)
+    a, b = load_demos(path, num_demos=4), load_demos(again)
+    assert b.num_demos == 4
     assert torch.equal(a.num_states, b.num_states)
     assert torch.equal(a.actions, b.actions) and torch.equal(a.obs, b.obs)
 
