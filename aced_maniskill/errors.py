@@ -14,7 +14,8 @@ class UsageError(ValueError):
 def run_cli(main: Callable[[T], object], args_type: type[T]) -> None:
     """Parse `args_type` (against a checkpoint's settings when resuming or evaluating: runs.parse_cli)
     and run `main`. UsageError and the demo loader's DemoError print one line and exit with status 2;
-    ACED_DEBUG=1 (or --debug where a script has it) re-raises them."""
+    ACED_DEBUG=1 (or --debug where a script has it) re-raises them. Ctrl-C outside the training loop
+    (which saves and exits on its own) prints one line and exits with 130."""
     from aced_maniskill.demos import DemoError  # the loader's own error type
     from aced_maniskill.runs import parse_cli
 
@@ -26,3 +27,7 @@ def run_cli(main: Callable[[T], object], args_type: type[T]) -> None:
             raise
         print(f"error: {e}", file=sys.stderr, flush=True)
         sys.exit(2)
+    except KeyboardInterrupt:  # Ctrl-C outside the training loop (set-up, BC, the final evaluation)
+        print("interrupted outside the training loop: nothing more was saved (a checkpoint, if any, is the "
+              "last one written)", file=sys.stderr, flush=True)
+        sys.exit(130)

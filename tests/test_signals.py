@@ -31,3 +31,24 @@ def test_sigint_saves_a_checkpoint_and_an_interrupted_summary(pick_demos, tmp_pa
     # ManiSkill's known-harmless lines (aced_maniskill/quiet.py) are not printed, by the training process
     # or its env workers (the evaluation env records video: ManiSkill's RecordEpisode would say it).
     assert "not installed with git" not in "".join(lines) + out and "Falling back" not in "".join(lines) + out
+
+
+def test_ctrl_c_outside_the_training_loop_is_one_line_and_exit_130(pick_demos, tmp_path, monkeypatch, capsys):
+    """Ctrl-C during BC (before the loop's own handler is installed): one line, exit 130, no traceback."""
+    import pytest
+
+    from conftest import script
+
+    ppo_aced = script("ppo_aced")
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ppo_aced, "behaviour_cloning", interrupted)
+    monkeypatch.setattr(sys, "argv", ["ppo_aced.py", "--demo-path", str(pick_demos[0]), "--runs-dir", str(tmp_path),
+                                      "--num-eval-envs", "1", "--bc-epochs", "1"])
+    with pytest.raises(SystemExit) as info:
+        ppo_aced.run_cli(ppo_aced.main, ppo_aced.Args)
+    err = capsys.readouterr().err
+    assert info.value.code == 130 and "interrupted outside the training loop" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
