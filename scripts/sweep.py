@@ -12,6 +12,8 @@ run is reported with its log and does not stop the others. Grids live in scripts
 
 import csv
 import json
+import os
+import socket
 import subprocess
 import sys
 import time
@@ -65,6 +67,7 @@ def run_trial(cmd: list[str], log_path: str) -> int:
     """One training run as a subprocess of a Ray worker; its output goes to the run's log."""
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
+        print(f"# {socket.gethostname()}, nice {os.nice(0)}: {' '.join(cmd)}", file=log, flush=True)
         return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
 
 
@@ -105,6 +108,11 @@ def run_sweep(args: RunArgs) -> None:
     if not commands:  # every run finished before: no Ray needed
         print(f"sweep {grid.name}: {len(todo)} runs, {skipped} finished before, 0 to run; folder {out}", flush=True)
     else:
+        if args.address is None:
+            # Ray starts its workers 15 nice levels below the driver: on a machine that runs anything
+            # else the runs (the workers' subprocesses) would wait on it. They take the sweep's own
+            # priority instead (`nice` the sweep to lower them); a cluster's raylets keep their setting.
+            os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(address=args.address, include_dashboard=args.dashboard, log_to_driver=False)
         print(f"sweep {grid.name}: {len(todo)} runs, {skipped} finished before, {total} to run on Ray "
               f"({ray.cluster_resources().get('CPU', 0):.0f} CPUs, {args.cpus_per_trial:g} per run); folder {out}",

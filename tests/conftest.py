@@ -78,6 +78,17 @@ def train(name, *argv) -> str:
     return out.getvalue()
 
 
+def replay_tool(*argv) -> str:
+    """ManiSkill's `python -m mani_skill.trajectory.replay_trajectory ARGV` in this process (its own
+    parse and main, one replay process); returns what it printed."""
+    from mani_skill.trajectory import replay_trajectory
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+        replay_trajectory.main(replay_trajectory.parse_args(list(map(str, argv))))
+    return out.getvalue()
+
+
 def read_events(run_dir, tag):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -96,6 +107,23 @@ def usage_error(name, *argv) -> str:
     message = str(info.value)
     assert "\n" not in message.strip(), message
     return message
+
+
+# Seconds each file took in one test process (idle machine, `--durations=0`, summed per file, mean of
+# two suite runs). The
+# files run heaviest first (with `--no-loadscope-reorder`), so that the test processes, each taking
+# the next file when it is free, finish close together. A file not listed runs after these.
+FILE_SECONDS = {
+    "test_sac.py": 140, "test_ppo_runs.py": 130, "test_cli.py": 127, "test_sweep.py": 85, "test_demos.py": 70,
+    "test_ppo.py": 66, "test_any_task_training.py": 65, "test_any_task.py": 60, "test_tasks.py": 58,
+    "test_kept_replay.py": 47, "test_forward_curriculum.py": 43, "test_fresh_goals.py": 43,
+    "test_ppo_curriculum.py": 43, "test_signals.py": 37, "test_goals.py": 35, "test_reset_hook.py": 26,
+    "test_updates.py": 22, "test_vector_envs.py": 10,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))  # stable: a file's tests keep their order
 
 
 # In-process runs share this interpreter: one torch thread for all of them (the env workers have the

@@ -10,7 +10,7 @@ import torch
 
 from aced_maniskill.demos import load_demos
 from aced_maniskill.reset_hook import DemoResetMixin, demo_reset_spec
-from conftest import assert_state_equal, run_script
+from conftest import assert_state_equal, replay_tool
 
 C_MAX = 4
 MANISKILL_TASKS = ["PickCube-v1", "StackCube-v1", "PushCube-v1"]
@@ -114,8 +114,7 @@ def test_control_mode_conversion_round_trip_drives_the_hook(maniskill_demos, tmp
     assert all(successes)
     with pytest.raises(Exception, match="-c pd_ee_delta_pos -o state --save-traj"):
         load_demos(joint, control_mode="pd_ee_delta_pos")
-    run_script("-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", joint, "-c", "pd_ee_delta_pos",
-               "-o", "state", "--save-traj")
+    replay_tool("--traj-path", joint, "-c", "pd_ee_delta_pos", "-o", "state", "--save-traj")
     converted = tmp_path / "joint.state.pd_ee_delta_pos.physx_cpu.h5"
     demos = load_demos(converted, env_id="PickCube-v1", control_mode="pd_ee_delta_pos", obs_mode="state")
     assert demos.num_demos == len(successes) and demos.obs is not None

@@ -3,6 +3,7 @@ exit status 2, no traceback, nothing written. The messages are checked in this p
 own parse and checks); the exit status and the bare one-line stderr in a real interpreter."""
 
 import json
+import runpy
 import subprocess
 import sys
 
@@ -49,14 +50,19 @@ def test_bad_values_are_refused_before_any_work(name, args, message, tmp_path):
     assert not any(tmp_path.iterdir())  # nothing was written
 
 
-@pytest.mark.parametrize("path,args,message", [
-    ("scripts/ppo_aced.py", ["--num-envs", 0], "--num-envs must be positive, got 0"),
-    ("scripts/generate_demos.py", ["--num-demos", 0], "--num-demos must be at least 1, got 0"),
-])
-def test_usage_errors_exit_2_with_one_line_and_no_traceback(path, args, message, tmp_path):
-    where = ["--out", tmp_path / "x.h5"] if "generate" in path else ["--runs-dir", tmp_path]
-    assert message in fails(path, *args, *where)
+def test_usage_errors_exit_2_with_one_line_and_no_traceback(tmp_path):
+    assert "--num-envs must be positive, got 0" in fails("scripts/ppo_aced.py", "--num-envs", 0, "--runs-dir", tmp_path)
     assert not any(tmp_path.iterdir())
+
+
+def test_a_script_run_as_main_exits_2_with_one_line(tmp_path, monkeypatch, capsys):
+    """The script file executed as `__main__` (what the interpreter runs), in this process."""
+    monkeypatch.setattr(sys, "argv", ["generate_demos.py", "--num-demos", "0", "--out", str(tmp_path / "x.h5")])
+    with pytest.raises(SystemExit) as info:
+        runpy.run_path(str(ROOT / "scripts" / "generate_demos.py"), run_name="__main__")
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
+    assert "--num-demos must be at least 1, got 0" in err and not any(tmp_path.iterdir())
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

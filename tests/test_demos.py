@@ -12,7 +12,7 @@ from mani_skill.trajectory import utils as trajectory_utils
 from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset, load_h5_data
 
 from aced_maniskill.demos import DemoError, check_state_layout, load_demos
-from conftest import GRASP_FLAG_COLUMNS, cuda, make_env, run_script, train
+from conftest import GRASP_FLAG_COLUMNS, cuda, make_env, replay_tool, run_script, train
 
 
 def sha(path):
@@ -113,7 +113,7 @@ def test_maniskill_replay_tool_replays_demos(stack_demos, tmp_path):
     copy = tmp_path / "stack.h5"
     shutil.copy(path, copy)
     shutil.copy(path.with_suffix(".json"), copy.with_suffix(".json"))
-    log = run_script("-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", copy, "--count", 2)
+    log = replay_tool("--traj-path", copy, "--count", 2)
     assert "2/2" in log
 
 

@@ -1,5 +1,7 @@
 import json
 import math
+import os
+import socket
 
 import pytest
 
@@ -43,7 +45,7 @@ def test_curve_milestones_average_over_the_seeds_that_reached_them():
     assert m == {"all_at_least_stage_2": (15360.0, 2), "all_normal": (51200.0, 1)}
 
 
-def test_smoke_sweep_on_local_ray_reports_failures_and_reruns_skip(pick_demos, tmp_path):
+def test_smoke_sweep_on_local_ray_reports_failures_and_reruns_skip(pick_demos, tmp_path, monkeypatch, capsys):
     """One Ray start: the smoke grid with a cell that cannot run (999 demos from a file of 8). It fails
     with its log, the other cell still finishes, and a rerun skips what finished without starting Ray."""
     smoke = (ROOT / "scripts" / "grids" / "smoke.toml").read_text()
@@ -56,6 +58,8 @@ def test_smoke_sweep_on_local_ray_reports_failures_and_reruns_skip(pick_demos, t
     assert "2 runs, 0 finished before, 2 to run" in log and "1 done, 1 failed" in log
     assert "num-demos=999__seed0: FAILED (exit 2)" in log
     assert "asked for 999 demos" in (out / "logs" / "num-demos=999__seed0.log").read_text()
+    # The runs had the sweep's priority (Ray's default would start them at nice +15).
+    assert (out / "logs" / "num-demos=5__seed0.log").read_text().startswith(f"# {socket.gethostname()}, nice {os.nice(0)}: ")
     summary = json.loads((out / "num-demos=5__seed0" / "summary.json").read_text())
     assert summary["args"]["seed"] == 0 and summary["num_demos"] == 5 and summary["total_env_steps"] == 128
     for name in ("results.csv", "results.md", "convergence.png", "curves.png"):
@@ -64,9 +68,16 @@ def test_smoke_sweep_on_local_ray_reports_failures_and_reruns_skip(pick_demos, t
     assert "| num-demos=5 | 1 | 0/1 |" in report and "| num-demos=999 | 1 | 0/0 | – | – | 1 | 0 |" in report
 
     grid.write_text(smoke.replace("num-demos = [5, 8]", "num-demos = [5]"))
-    again = run_script("scripts/sweep.py", "run", "--grid", grid, "--seeds", 0, "--out", out, "--no-report",
-                       "--set", f"demo-path={pick_demos[0]}", timeout=300)
-    assert "1 runs, 1 finished before, 0 to run" in again and "Ray" not in again
+    import ray
+
+    def no_ray(*args, **kwargs):
+        raise AssertionError("a rerun with nothing left to run started Ray")
+
+    monkeypatch.setattr(ray, "init", no_ray)
+    sweep = script("sweep")
+    sweep.run_sweep(sweep.RunArgs(grid=str(grid), seeds=(0,), out=str(out), report=False,
+                                  set=(f"demo-path={pick_demos[0]}",)))
+    assert "1 runs, 1 finished before, 0 to run" in capsys.readouterr().out
 
 
 def test_report_tells_failed_runs_from_queued_or_running_ones(tmp_path):
