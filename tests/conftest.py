@@ -109,10 +109,10 @@ def usage_error(name, *argv) -> str:
     return message
 
 
-# Seconds each file took in one test process (idle machine, `--durations=0`, summed per file, mean of
-# two suite runs). The
-# files run heaviest first (with `--no-loadscope-reorder`), so that the test processes, each taking
-# the next file when it is free, finish close together. A file not listed runs after these.
+# Seconds each file took in one test process (idle machine, `--durations=0`, summed per file, about the
+# mean of two suite runs). The files run heaviest first (with `--no-loadscope-reorder`), so that the
+# test processes, each taking the next file when it is free, finish close together. A file not listed
+# runs after these.
 FILE_SECONDS = {
     "test_sac.py": 140, "test_ppo_runs.py": 130, "test_cli.py": 127, "test_sweep.py": 85, "test_demos.py": 70,
     "test_ppo.py": 66, "test_any_task_training.py": 65, "test_any_task.py": 60, "test_tasks.py": 58,
