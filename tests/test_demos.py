@@ -114,7 +114,7 @@ def test_maniskill_replay_tool_replays_demos(stack_demos, tmp_path):
     shutil.copy(path, copy)
     shutil.copy(path.with_suffix(".json"), copy.with_suffix(".json"))
     log = replay_tool("--traj-path", copy, "--count", 2)
-    assert "2/2" in log
+    assert "Replayed 2 episodes, 2/2=100.00% demos saved" in log  # tqdm's bar says 2/2 even if both fail
 
 
 @pytest.mark.parametrize("which", ["pick", "stack"])
