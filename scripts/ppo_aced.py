@@ -478,7 +478,9 @@ def main(args: Args):
                     interrupted=stop.requested)
         else:
             with torch.no_grad():
-                final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+                # No RL step since BC (a BC-only run): the policy and the seeds are the BC evaluation's.
+                final = (bc_eval if use_bc and global_step == 0
+                         else evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed))
                 from_stages = eval_from_stages() if args.eval_stages else None
             writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
             end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts, final, from_stages)

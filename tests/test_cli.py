@@ -123,6 +123,9 @@ def test_bc_only_run_has_no_rl(ppo_bc_run):
     summary = json.loads((ppo_bc_run[0] / "summary.json").read_text())
     assert summary["total_env_steps"] == 0 and summary["bc"] is not None and summary["evals"] == []
     assert summary["final_eval"]["num_episodes"] == 1
+    # No env step after BC: the final evaluation is the BC one (same policy, same seeds), not run again.
+    assert summary["final_eval"] == {k: summary["bc"][k] for k in summary["final_eval"]}
+    assert len(list((ppo_bc_run[0] / "videos").glob("*.mp4"))) == 1
 
 
 def test_capture_video_saves_evaluation_mp4(ppo_bc_run):

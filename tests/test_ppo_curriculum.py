@@ -9,12 +9,12 @@ from conftest import train
 
 @pytest.fixture(scope="module")
 def moved_on_run(pick_demos, runs_dir):
-    """A run whose workers leave stage 1: BC for 2000 epochs (every one: no early stopping), then PPO
-    with phi 0.5 on one episode."""
+    """A run whose workers leave stage 1: BC for 500 epochs at 3x the default learning rate (every
+    epoch: no early stopping), then PPO with phi 0.5 on one episode."""
     train("ppo_aced", "--demo-path", pick_demos[0], "--runs-dir", runs_dir, "--run-name", "cur", "--num-envs", 2,
           "--num-steps", 64, "--eval-every", 2, "--eval-episodes", 1, "--final-eval-episodes", 2, "--save-every", 2,
           "--num-eval-envs", 1, "--total-timesteps", 512, "--threshold", 0.5, "--window", 1, "--check-every-steps", 128,
-          "--c-max", 3, "--curriculum-workers", 2, "--bc-epochs", 2000, "--bc-patience", 0, "--bc-heldout", 0,
+          "--c-max", 3, "--curriculum-workers", 2, "--bc-epochs", 500, "--bc-lr", 3e-3, "--bc-patience", 0, "--bc-heldout", 0,
           "--eval-stages")
     return runs_dir / "cur"
 

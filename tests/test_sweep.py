@@ -2,11 +2,12 @@ import json
 import math
 import os
 import socket
+import sys
 
 import pytest
 
 from aced_maniskill.sweeps import aggregate, flags, load_grid, mean_ci, mean_milestones, trials
-from conftest import ROOT, run_script, script
+from conftest import ROOT, script
 
 
 def test_grid_expands_axes_variants_and_seeds():
@@ -47,14 +48,23 @@ def test_curve_milestones_average_over_the_seeds_that_reached_them():
 
 def test_smoke_sweep_on_local_ray_reports_failures_and_reruns_skip(pick_demos, tmp_path, monkeypatch, capsys):
     """One Ray start: the smoke grid with a cell that cannot run (999 demos from a file of 8). It fails
-    with its log, the other cell still finishes, and a rerun skips what finished without starting Ray."""
+    with its log, the other cell still finishes, and a rerun skips what finished without starting Ray.
+    The sweep's command line runs in this process (its runs are subprocesses of Ray's workers as ever)."""
     smoke = (ROOT / "scripts" / "grids" / "smoke.toml").read_text()
     assert "num-demos = [5, 8]" in smoke
     grid = tmp_path / "smoke_bad.toml"
     grid.write_text(smoke.replace("num-demos = [5, 8]", "num-demos = [5, 999]"))
     out = tmp_path / "sweep"
-    log = run_script("scripts/sweep.py", "run", "--grid", grid, "--seeds", 0, "--out", out,
-                     "--set", f"demo-path={pick_demos[0]}", timeout=900)
+    sweep = script("sweep")
+    monkeypatch.setattr(sys, "argv", ["sweep.py", "run", "--grid", str(grid), "--seeds", "0", "--out", str(out),
+                                      "--set", f"demo-path={pick_demos[0]}"])
+    niceness = os.environ.get("RAY_worker_niceness")
+    try:
+        sweep.main()
+    finally:
+        if niceness is None:  # the sweep sets it for the local Ray instance it starts
+            os.environ.pop("RAY_worker_niceness", None)
+    log = capsys.readouterr().out
     assert "2 runs, 0 finished before, 2 to run" in log and "1 done, 1 failed" in log
     assert "num-demos=999__seed0: FAILED (exit 2)" in log
     assert "asked for 999 demos" in (out / "logs" / "num-demos=999__seed0.log").read_text()
@@ -74,7 +84,6 @@ def test_smoke_sweep_on_local_ray_reports_failures_and_reruns_skip(pick_demos, t
         raise AssertionError("a rerun with nothing left to run started Ray")
 
     monkeypatch.setattr(ray, "init", no_ray)
-    sweep = script("sweep")
     sweep.run_sweep(sweep.RunArgs(grid=str(grid), seeds=(0,), out=str(out), report=False,
                                   set=(f"demo-path={pick_demos[0]}",)))
     assert "1 runs, 1 finished before, 0 to run" in capsys.readouterr().out
