@@ -17,7 +17,10 @@ from aced_maniskill.errors import UsageError
 
 # Settings a resumed run may change (where given; else the checkpoint's); every other one is the
 # checkpoint's.
-RESUMABLE_FIELDS = {
+# Training settings a resume may change, recorded in its entry of the summary's resumed_from: the
+# training envs' cube spawn (widened once a policy has learnt the task's own starts).
+RESUME_CHANGEABLE_FIELDS = {"train_cube_spawn"}
+RESUMABLE_FIELDS = RESUME_CHANGEABLE_FIELDS | {
     "total_timesteps", "run_name", "runs_dir", "resume", "eval_every", "eval_episodes", "final_eval_episodes",
     "eval_stages", "save_every", "stop_on_convergence", "capture_video", "save_buffer", "debug",
     # The warm start is in the checkpoint: BC settings no longer matter.
@@ -163,10 +166,24 @@ def converged_at(evals: list[dict]) -> Optional[dict]:
     return None
 
 
-def note_resume(summary: dict, checkpoint: str, global_step: int, **extra) -> None:
-    """Record a resume in the summary. When the checkpoint ends a finished leg, that leg's final
-    evaluation moves into the record, so the next leg's final does not erase it."""
+def changed_on_resume(ckpt_args: dict, args) -> dict:
+    """{field: [checkpoint's value, this leg's]} for the training settings this resume changes."""
+    return {name: [ckpt_args.get(name), getattr(args, name)] for name in sorted(RESUME_CHANGEABLE_FIELDS)
+            if hasattr(args, name) and ckpt_args.get(name) != getattr(args, name)}
+
+
+def describe_changes(changed: dict) -> str:
+    """The resume line's note of changed settings, e.g. ' with --train-cube-spawn 0.2 (was None)'."""
+    return "".join(f" with --{name.replace('_', '-')} {new} (was {old})" for name, (old, new) in changed.items())
+
+
+def note_resume(summary: dict, checkpoint: str, global_step: int, changed: Optional[dict] = None, **extra) -> None:
+    """Record a resume in the summary, with the training settings it changed (`changed_on_resume`).
+    When the checkpoint ends a finished leg, that leg's final evaluation moves into the record, so
+    the next leg's final does not erase it."""
     entry = dict(checkpoint=checkpoint, step=global_step, **extra)
+    if changed:
+        entry["changed"] = changed
     if summary.get("final_eval") and summary.get("total_env_steps") == global_step:
         entry["final_eval"] = summary["final_eval"]
         if summary.get("final_eval_from_stages"):

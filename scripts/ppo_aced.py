@@ -26,8 +26,8 @@ from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.runs import (
-    StopRequest, converged_at, end_run, make_run_dir, note_resume, rng_state, save_checkpoint, set_rng_state,
-    settings_from_checkpoint, write_json,
+    StopRequest, changed_on_resume, converged_at, describe_changes, end_run, make_run_dir, note_resume, rng_state,
+    save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
 )
 from aced_maniskill.config import check_args, curriculum_workers, forward_curriculum, load_run_demos, task_defaults
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
@@ -385,11 +385,13 @@ def main(args: Args):
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
-        note_resume(summary, args.resume, global_step)
+        changed = changed_on_resume(ckpt["args"], args)
+        note_resume(summary, args.resume, global_step, changed)
         set_rng_state(ckpt["rng"], envs)
         # New episodes from the restored env RNG streams, not the first reset's seeds again.
         next_obs = tracker.reset(seed=None).to(device)
-        print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}", flush=True)
+        print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}"
+              f"{describe_changes(changed)}", flush=True)
     else:
         next_obs = tracker.reset(seed=args.seed).to(device)
 

@@ -32,8 +32,8 @@ from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.goals import GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_goal_spec
 from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
 from aced_maniskill.runs import (
-    StopRequest, converged_at, end_run, make_run_dir, note_resume, rng_state, save_checkpoint, set_rng_state,
-    settings_from_checkpoint, write_json,
+    StopRequest, changed_on_resume, converged_at, describe_changes, end_run, make_run_dir, note_resume, rng_state,
+    save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
 )
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
@@ -546,11 +546,12 @@ def main(args: Args):
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
-        note_resume(summary, args.resume, global_step, buffer_restored=ckpt.get("buffer") is not None)
+        changed = changed_on_resume(ckpt["args"], args)
+        note_resume(summary, args.resume, global_step, changed, buffer_restored=ckpt.get("buffer") is not None)
         set_rng_state(ckpt["rng"], envs)
         obs = tracker.reset(seed=None).to(device)
         print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}, "
-              f"replay {len(rb)} transitions", flush=True)
+              f"replay {len(rb)} transitions{describe_changes(changed)}", flush=True)
     else:
         obs = tracker.reset(seed=args.seed).to(device)
     start_time = time.time()

@@ -142,8 +142,9 @@ def test_resume_continues_at_the_same_step_stages_and_buffer(sac_pick_run, pick_
     first_dir, _ = sac_pick_run
     first = torch.load(first_dir / "checkpoint.pt", weights_only=False)
     log = train("sac_aced", "--demo-path", pick_demos[0], "--runs-dir", tmp_path, *SMOKE, *SAC_CURRICULUM,
-                "--steps-per-iteration", 128, "--eval-every", 2, "--learning-starts", 128, "--total-timesteps", 768, "--run-name", "second", "--resume", first_dir / "checkpoint.pt")
-    assert "at iteration 4, step 512, replay 512 transitions" in log
+                "--steps-per-iteration", 128, "--eval-every", 2, "--learning-starts", 128, "--total-timesteps", 768, "--run-name", "second", "--resume", first_dir / "checkpoint.pt",
+                "--train-cube-spawn", 0.2)
+    assert "at iteration 4, step 512, replay 512 transitions with --train-cube-spawn 0.2 (was None)" in log
     second = torch.load(tmp_path / "second" / "checkpoint.pt", weights_only=False)
     # --save-buffer carried over from the checkpoint without being repeated.
     assert second["global_step"] == 768 and second["buffer"]["size"] == 768
@@ -166,6 +167,9 @@ def test_resume_continues_at_the_same_step_stages_and_buffer(sac_pick_run, pick_
     first_summary = first["summary"]
     summary = json.loads((tmp_path / "second" / "summary.json").read_text())
     assert summary["resumed_from"][0]["final_eval"] == first_summary["final_eval"]
+    # The one training setting a resume may change is recorded in its entry, and the second leg used it.
+    assert summary["resumed_from"][0]["changed"] == {"train_cube_spawn": [None, 0.2]}
+    assert summary["args"]["train_cube_spawn"] == second["args"]["train_cube_spawn"] == 0.2
     assert summary["total_env_steps"] == 768 and summary["final_eval"]["num_episodes"] == first_summary["final_eval"]["num_episodes"]
 
 

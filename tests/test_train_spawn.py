@@ -1,7 +1,10 @@
 """--train-cube-spawn: PickCubeBinary-v1's cube spawn square widened in the training envs only."""
+from dataclasses import asdict
+
 import numpy as np
 import torch
 
+from aced_maniskill.runs import save_checkpoint, settings_from_checkpoint
 from conftest import make_env, parse, script, usage_error
 
 SAC, PPO = "sac_aced", "ppo_aced"
@@ -56,3 +59,18 @@ def test_bad_values_and_other_tasks_are_refused(tmp_path):
         assert f"{env_id} has no such setting" in usage_error(PPO, "--env-id", env_id, "--train-cube-spawn", 0.15,
                                                               "--runs-dir", tmp_path)
     assert not any(tmp_path.iterdir())
+
+
+def test_a_resume_may_widen_the_spawn_and_other_settings_stay_fixed(tmp_path):
+    """--resume with --train-cube-spawn runs the next leg with it (a spawn widened once the task's own
+    starts are learnt); without the flag the checkpoint's value holds; other settings stay refused.
+    Fails if a resume refuses the flag, ignores it, or loses the checkpoint's value when not given."""
+    for name, keys in ((SAC, ("actor", "normalizer")), (PPO, ("agent",))):
+        ckpt = tmp_path / f"{name}.pt"
+        save_checkpoint(ckpt, args=asdict(parse(name, "--train-cube-spawn", 0.15)), **dict.fromkeys(keys))
+        widened, _ = settings_from_checkpoint(parse(name, "--resume", ckpt, "--train-cube-spawn", 0.2), keys)
+        kept, _ = settings_from_checkpoint(parse(name, "--resume", ckpt), keys)
+        assert (widened.train_cube_spawn, kept.train_cube_spawn) == (0.2, 0.15)
+        assert "--seed 5 differs from the checkpoint's 1" in usage_error(name, "--resume", ckpt, "--seed", 5)
+        assert "--train-cube-spawn must lie in (0, 0.2] m" in usage_error(name, "--resume", ckpt,
+                                                                         "--train-cube-spawn", 0.3)
