@@ -74,6 +74,11 @@ class ForwardCurriculum:
         self.history[i, -1] = int(bool(success))
         self.num_recorded += 1
 
+    def forget(self) -> None:
+        """Clear every seed's history (its starts have changed, e.g. a resume that widens the spawn):
+        every seed scores as not yet played again; staleness, the RNG and the counts go on."""
+        self.history[:] = 0
+
     def stats(self) -> dict:
         """What the logs show: the score histogram, the fraction of the pool solved, and the sampling
         distribution's effective size (1 / sum p^2: the pool size when uniform, 1 when on one seed)."""

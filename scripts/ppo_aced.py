@@ -380,12 +380,14 @@ def main(args: Args):
         optimizer.load_state_dict(ckpt["optimizer"])
         if controller is not None:
             controller.load_state_dict(ckpt["controller"])
+        changed = changed_on_resume(ckpt["args"], args)
         if forward is not None and ckpt.get("forward") is not None:
             forward.load_state_dict(ckpt["forward"])
+            if changed:  # the pool's seeds now start elsewhere: their histories describe other starts
+                forward.forget()
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
-        changed = changed_on_resume(ckpt["args"], args)
         note_resume(summary, args.resume, global_step, changed)
         set_rng_state(ckpt["rng"], envs)
         # New episodes from the restored env RNG streams, not the first reset's seeds again.

@@ -535,8 +535,11 @@ def main(args: Args):
         learner.load_state_dict(ckpt)
         if controller is not None:
             controller.load_state_dict(ckpt["controller"])
+        changed = changed_on_resume(ckpt["args"], args)
         if forward is not None and ckpt.get("forward") is not None:
             forward.load_state_dict(ckpt["forward"])
+            if changed:  # the pool's seeds now start elsewhere: their histories describe other starts
+                forward.forget()
         if ckpt.get("buffer") is not None:
             rb.load_state_dict(ckpt["buffer"])
             rb.end_episodes()  # the envs start new episodes
@@ -546,7 +549,6 @@ def main(args: Args):
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary
-        changed = changed_on_resume(ckpt["args"], args)
         note_resume(summary, args.resume, global_step, changed, buffer_restored=ckpt.get("buffer") is not None)
         set_rng_state(ckpt["rng"], envs)
         obs = tracker.reset(seed=None).to(device)

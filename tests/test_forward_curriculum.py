@@ -200,7 +200,11 @@ def test_demo_free_forward_curriculum_trains_reads_no_demos_and_resumes(tmp_path
     solved = [line for line in fig.axes[0].get_lines() if line.get_label().startswith("forward curriculum")]
     assert len(solved) == 1 and list(solved[0].get_xdata()) == [s for s, _, _ in record["history"]]
     assert list(solved[0].get_ydata()) == pytest.approx([v for _, v in read_events(tmp_path / "fwd", "forward/solved_fraction")])
-    first = torch.load(tmp_path / "fwd" / "checkpoint.pt", weights_only=False)["forward"]
+    # Histories with successes in them (a random policy's run has none), so that keeping and clearing differ.
+    ckpt = torch.load(tmp_path / "fwd" / "checkpoint.pt", weights_only=False)
+    ckpt["forward"]["history"] = np.random.default_rng(0).integers(0, 2, ckpt["forward"]["history"].shape, dtype=np.int8)
+    torch.save(ckpt, tmp_path / "fwd" / "checkpoint.pt")
+    first = ckpt["forward"]
     train("sac_aced", *common, "--total-timesteps", 512, "--run-name", "again",
           "--resume", tmp_path / "fwd" / "checkpoint.pt")  # nothing left to train
     again = torch.load(tmp_path / "again" / "checkpoint.pt", weights_only=False)["forward"]
@@ -210,6 +214,17 @@ def test_demo_free_forward_curriculum_trains_reads_no_demos_and_resumes(tmp_path
     restored.draw(), restored.draw()
     assert again["rng"] == restored.rng.bit_generator.state and again["num_draws"] == first["num_draws"] + 2
     assert again["num_recorded"] == first["num_recorded"] and (again["history"] == first["history"]).all()
+    # A resume that widens the training spawn moves every pool seed's start: the histories are cleared,
+    # the draws go on from the restored RNG and staleness (and so pick other seeds than `again`'s).
+    train("sac_aced", *common, "--total-timesteps", 512, "--run-name", "wider", "--train-cube-spawn", 0.2,
+          "--resume", tmp_path / "fwd" / "checkpoint.pt")
+    wider = torch.load(tmp_path / "wider" / "checkpoint.pt", weights_only=False)["forward"]
+    cleared = ForwardCurriculum(range(50), seed=0)
+    cleared.load_state_dict(first)
+    cleared.forget()
+    cleared.draw(), cleared.draw()
+    assert not wider["history"].any() and wider["rng"] == cleared.rng.bit_generator.state
+    assert (wider["staleness"] == cleared.staleness).all() and (wider["staleness"] != again["staleness"]).any()
 
 
 @pytest.mark.parametrize("args,message", [
