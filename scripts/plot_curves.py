@@ -26,6 +26,9 @@ class Args:
     """PNG path (default: <run_dir>/curves.png)"""
     title: Optional[str] = None
     """figure title (default: the run folder name)"""
+    earlier: Optional[str] = None
+    """run folder of the leg this run was resumed from, when that wrote to another folder: its
+    evaluations are drawn too, in grey"""
 
 
 def scalars(acc: EventAccumulator, tag: str):
@@ -44,6 +47,11 @@ def plot(args: Args):
     c_max = summary.get("args", {}).get("c_max", 5)
 
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7), sharex=True, gridspec_kw=dict(height_ratios=[3, 2]))
+    if args.earlier:
+        before = EventAccumulator(str(args.earlier), size_guidance={"scalars": 0})
+        before.Reload()
+        steps, success = scalars(before, "eval/success_rate")
+        ax1.plot(steps, success, marker=".", c="gray", label=f"eval success, {Path(args.earlier).name}")
     steps, success = scalars(acc, "eval/success_rate")
     ax1.plot(steps, success, marker=".", label="eval success (true initial states)")
     steps, solved = scalars(acc, "forward/solved_fraction")
@@ -58,6 +66,10 @@ def plot(args: Args):
     if earlier:
         ax1.plot([r["step"] for r in earlier], [r["final_eval"]["success_rate"] for r in earlier], "r*", ms=12,
                  mfc="none", label="final eval of an earlier leg (resumed there)")
+    for entry in summary.get("resumed_from", []):
+        if entry.get("changed"):
+            change = ", ".join(f"--{k.replace('_', '-')} {new}" for k, (_, new) in entry["changed"].items())
+            ax1.axvline(entry["step"], c="black", ls="--", lw=1, label=f"resumed with {change}")
     if summary.get("steps_to_convergence"):
         ax1.axvline(summary["steps_to_convergence"], c="green", ls=":", label="convergence")
     ax1.set_ylabel("success rate")

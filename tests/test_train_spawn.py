@@ -2,6 +2,7 @@
 from dataclasses import asdict
 
 import numpy as np
+import pytest
 import torch
 
 from aced_maniskill.runs import save_checkpoint, settings_from_checkpoint
@@ -74,3 +75,25 @@ def test_a_resume_may_widen_the_spawn_and_other_settings_stay_fixed(tmp_path):
         assert "--seed 5 differs from the checkpoint's 1" in usage_error(name, "--resume", ckpt, "--seed", 5)
         assert "--train-cube-spawn must lie in (0, 0.2] m" in usage_error(name, "--resume", ckpt,
                                                                          "--train-cube-spawn", 0.3)
+
+
+def test_the_learning_curve_marks_a_resume_that_widened_the_spawn(tmp_path):
+    """plot_curves draws the earlier leg's evaluations (its own folder) and a line at the resume that
+    changed the spawn. Fails if either is missing or drawn at another step."""
+    import json
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    for name, evals in (("before", [(10, 0.8), (20, 0.9)]), ("after", [(30, 0.95)])):
+        with SummaryWriter(str(tmp_path / name)) as writer:
+            for step, value in evals:
+                writer.add_scalar("eval/success_rate", value, step)
+    (tmp_path / "after" / "summary.json").write_text(json.dumps(dict(resumed_from=[
+        dict(checkpoint="before/checkpoint.pt", step=20, changed={"train_cube_spawn": [None, 0.2]})])))
+    plot_curves = script("plot_curves")
+    fig = plot_curves.plot(plot_curves.Args(str(tmp_path / "after"), earlier=str(tmp_path / "before")))
+    by_label = {line.get_label(): line for line in fig.axes[0].get_lines()}
+    assert list(by_label["eval success, before"].get_xdata()) == [10, 20]
+    assert list(by_label["eval success, before"].get_ydata()) == pytest.approx([0.8, 0.9])
+    assert list(by_label["eval success (true initial states)"].get_xdata()) == [30]
+    assert list(by_label["resumed with --train-cube-spawn 0.2"].get_xdata()) == [20, 20]
