@@ -15,11 +15,11 @@ import torch
 
 from aced_maniskill.errors import UsageError
 
-# Settings a resumed run may change (where given; else the checkpoint's); every other one is the
-# checkpoint's.
 # Training settings a resume may change, recorded in its entry of the summary's resumed_from: the
 # training envs' cube spawn (widened once a policy has learnt the task's own starts).
 RESUME_CHANGEABLE_FIELDS = {"train_cube_spawn"}
+# Settings a resumed run may change (where given; else the checkpoint's); every other one is the
+# checkpoint's.
 RESUMABLE_FIELDS = RESUME_CHANGEABLE_FIELDS | {
     "total_timesteps", "run_name", "runs_dir", "resume", "eval_every", "eval_episodes", "final_eval_episodes",
     "eval_stages", "save_every", "stop_on_convergence", "capture_video", "save_buffer", "debug",
