@@ -74,7 +74,8 @@ def plot(args: Args):
         ax1.axvline(summary["steps_to_convergence"], c="green", ls=":", label="convergence")
     ax1.set_ylabel("success rate")
     ax1.set_ylim(-0.02, 1.02)
-    ax1.legend(loc="upper left")  # both curves start low: the top left stays clear
+    # Both curves of a run from its start begin low: the top left stays clear (a later leg's do not).
+    ax1.legend(loc="lower right" if args.earlier else "upper left")
     ax1.grid(alpha=0.3)
 
     # Curriculum workers per stage (runs from before W workers logged envs per stage).
