@@ -8,7 +8,7 @@ import torch
 
 from aced_maniskill.demo_generation import default_demo_path, generate_demos
 from aced_maniskill.demos import DemoSet, load_demos
-from aced_maniskill.errors import UsageError
+from aced_maniskill.errors import UsageError, flag
 from aced_maniskill.forward_curriculum import ForwardCurriculum, pool_seeds
 
 # The paper's per-task settings (Appendix A): PPO clip, Adam lr, gradient clipping, threshold phi.
@@ -49,7 +49,7 @@ def _positive(args, *names):
     for name in names:
         value = getattr(args, name, None)
         if value is not None and value <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {value}")
+            raise UsageError(f"{flag(name)} must be positive, got {value}")
 
 
 def check_args(args) -> None:

@@ -11,6 +11,11 @@ class UsageError(ValueError):
     """A mistake the user can fix: a bad flag value, a missing or foreign file."""
 
 
+def flag(name: str) -> str:
+    """The command-line spelling of an Args field, as tyro parses it: `train_cube_spawn` -> `--train-cube-spawn`."""
+    return "--" + name.replace("_", "-")
+
+
 def run_cli(main: Callable[[T], object], args_type: type[T]) -> None:
     """Parse `args_type` (against a checkpoint's settings when resuming or evaluating: runs.parse_cli)
     and run `main`. UsageError and the demo loader's DemoError print one line and exit with status 2;

@@ -13,7 +13,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from aced_maniskill.errors import UsageError
+from aced_maniskill.errors import UsageError, flag
 
 # Training settings a resume may change, recorded in its entry of the summary's resumed_from: the
 # training envs' cube spawn (widened once a policy has learnt the task's own starts).
@@ -117,8 +117,8 @@ def check_against_checkpoint(cli, ckpt_args: dict, free: set, why: str):
             continue
         value, saved = getattr(cli, f.name), ckpt_args[f.name]
         if value != saved:
-            flag = "--" + f.name.replace("_", "-")
-            raise UsageError(f"{flag} {value} differs from the checkpoint's {saved}: " + why.format(flag=flag))
+            name = flag(f.name)
+            raise UsageError(f"{name} {value} differs from the checkpoint's {saved}: " + why.format(flag=name))
     return cli
 
 
@@ -174,7 +174,7 @@ def changed_on_resume(ckpt_args: dict, args) -> dict:
 
 def describe_changes(changed: dict) -> str:
     """The resume line's note of changed settings, e.g. ' with --train-cube-spawn 0.2 (was None)'."""
-    return "".join(f" with --{name.replace('_', '-')} {new} (was {old})" for name, (old, new) in changed.items())
+    return "".join(f" with {flag(name)} {new} (was {old})" for name, (old, new) in changed.items())
 
 
 def note_resume(summary: dict, checkpoint: str, global_step: int, changed: Optional[dict] = None, **extra) -> None:

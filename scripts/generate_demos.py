@@ -15,7 +15,7 @@ from typing import Literal, Optional
 
 from aced_maniskill.demo_generation import default_demo_path, generate_demos
 from aced_maniskill.demos import trajectory_paths
-from aced_maniskill.errors import UsageError, run_cli
+from aced_maniskill.errors import UsageError, flag, run_cli
 from aced_maniskill.expert import PLANS
 
 
@@ -52,7 +52,7 @@ def main(args: Args):
         raise UsageError(f"the straight-line expert has no plan for {args.env_id}: use one of {', '.join(PLANS)}")
     for name in ("num_demos", "num_envs", "chunk_size"):
         if getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+            raise UsageError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
     if args.goal_thresh is not None and args.goal_thresh <= 0:
         raise UsageError(f"--goal-thresh must be positive, got {args.goal_thresh}")
     if args.control_mode != "pd_ee_delta_pos":
