@@ -172,6 +172,20 @@ def changed_on_resume(ckpt_args: dict, args) -> dict:
             if hasattr(args, name) and ckpt_args.get(name) != getattr(args, name)}
 
 
+def restore_curricula(ckpt: dict, args, controller=None, forward=None) -> dict:
+    """Both trainers' resume of the curricula: the reverse curriculum's controller and the forward
+    curriculum's pool from the checkpoint, and the settings this resume changes (`changed_on_resume`).
+    A change means the pool's seeds now start elsewhere, so their histories are forgotten."""
+    if controller is not None:
+        controller.load_state_dict(ckpt["controller"])
+    changed = changed_on_resume(ckpt["args"], args)
+    if forward is not None and ckpt.get("forward") is not None:
+        forward.load_state_dict(ckpt["forward"])
+        if changed:
+            forward.forget()
+    return changed
+
+
 def describe_changes(changed: dict) -> str:
     """The resume line's note of changed settings, e.g. ' with --train-cube-spawn 0.2 (was None)'."""
     return "".join(f" with {flag(name)} {new} (was {old})" for name, (old, new) in changed.items())

@@ -26,7 +26,7 @@ from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.runs import (
-    StopRequest, changed_on_resume, converged_at, describe_changes, end_run, make_run_dir, note_resume, rng_state,
+    StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
     save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
 )
 from aced_maniskill.config import check_args, curriculum_workers, forward_curriculum, load_run_demos, task_defaults
@@ -378,13 +378,7 @@ def main(args: Args):
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
-        if controller is not None:
-            controller.load_state_dict(ckpt["controller"])
-        changed = changed_on_resume(ckpt["args"], args)
-        if forward is not None and ckpt.get("forward") is not None:
-            forward.load_state_dict(ckpt["forward"])
-            if changed:  # the pool's seeds now start elsewhere: their histories describe other starts
-                forward.forget()
+        changed = restore_curricula(ckpt, args, controller, forward)
         global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
         summary = dict(ckpt["summary"], args=asdict(args))
         tracker.summary = summary

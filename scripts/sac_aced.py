@@ -32,7 +32,7 @@ from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.goals import GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_goal_spec
 from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
 from aced_maniskill.runs import (
-    StopRequest, changed_on_resume, converged_at, describe_changes, end_run, make_run_dir, note_resume, rng_state,
+    StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
     save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
 )
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
@@ -533,13 +533,7 @@ def main(args: Args):
 
     if ckpt is not None:
         learner.load_state_dict(ckpt)
-        if controller is not None:
-            controller.load_state_dict(ckpt["controller"])
-        changed = changed_on_resume(ckpt["args"], args)
-        if forward is not None and ckpt.get("forward") is not None:
-            forward.load_state_dict(ckpt["forward"])
-            if changed:  # the pool's seeds now start elsewhere: their histories describe other starts
-                forward.forget()
+        changed = restore_curricula(ckpt, args, controller, forward)
         if ckpt.get("buffer") is not None:
             rb.load_state_dict(ckpt["buffer"])
             rb.end_episodes()  # the envs start new episodes

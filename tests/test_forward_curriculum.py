@@ -174,6 +174,35 @@ def test_gpu_partial_reset_from_pool_seeds_is_batched_and_per_env():
     env.close()
 
 
+def test_a_resume_restores_both_curricula_and_forgets_the_pool_only_when_a_setting_changed():
+    """runs.restore_curricula, which both trainers call on --resume."""
+    from types import SimpleNamespace
+
+    from aced_maniskill.curriculum import CurriculumController
+    from aced_maniskill.runs import restore_curricula
+
+    controller = CurriculumController(num_envs=2, c_max=3, threshold=0.5, check_period=1, window=1)
+    controller.record_episode(0, 1.0, 1)
+    controller.end_iteration()  # worker 0 moves to stage 2
+    forward = ForwardCurriculum(range(10), seed=3)
+    for _ in range(6):
+        forward.record(forward.draw(), True)
+    ckpt = dict(args=dict(train_cube_spawn=None, seed=0), controller=controller.state_dict(),
+                forward=copy.deepcopy(forward.state_dict()))
+    for spawn, expected_changed in ((None, {}), (0.2, {"train_cube_spawn": [None, 0.2]})):
+        fresh_controller, fresh_forward = CurriculumController(2, 3, 0.5, 1, 1), ForwardCurriculum(range(10), seed=0)
+        changed = restore_curricula(ckpt, SimpleNamespace(train_cube_spawn=spawn, seed=0), fresh_controller,
+                                    fresh_forward)
+        assert changed == expected_changed
+        assert fresh_controller.state_dict() == controller.state_dict()
+        assert fresh_forward.rng.bit_generator.state == forward.rng.bit_generator.state
+        assert (fresh_forward.staleness == forward.staleness).all() and fresh_forward.num_draws == 6
+        assert (fresh_forward.history == (forward.history if spawn is None else 0)).all()
+    assert forward.history.any()  # so that kept and cleared histories differ
+    # A run without either curriculum (--no-aced, no forward curriculum) resumes without them.
+    assert restore_curricula(ckpt, SimpleNamespace(train_cube_spawn=None, seed=0)) == {}
+
+
 def test_demo_free_forward_curriculum_trains_reads_no_demos_and_resumes(tmp_path):
     import json
 
