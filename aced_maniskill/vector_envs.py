@@ -363,10 +363,12 @@ def evaluate(envs, policy, num_episodes: int, seed: int) -> dict:
         for key, value in terms_ever.items():
             ever.setdefault(key, []).extend(value[:count].tolist())
     # ever_true: the fraction of episodes in which each boolean term of the task's evaluation held
-    # at some step (a policy that places the cube but never holds still shows here).
+    # at some step (a policy that places the cube but never holds still shows here). failed_seeds:
+    # the reset seeds of the episodes that failed, to look at one (`--evaluate --eval-seed S`).
     return dict(success_rate=float(np.mean(successes)), return_mean=float(np.mean(returns)),
                 episode_len=float(np.mean(lengths)), num_episodes=num_episodes,
-                ever_true={key: float(np.mean(value)) for key, value in sorted(ever.items())})
+                ever_true={key: float(np.mean(value)) for key, value in sorted(ever.items())},
+                failed_seeds=[seed + k for k, ok in enumerate(successes) if not ok])
 
 
 def evaluate_from_stages(envs, policy, demo_path: str, num_demos: Optional[int], c_max: int,

@@ -111,6 +111,10 @@ def check_smoke_run(run, algo, total, learning_starts):
     assert summary["total_env_steps"] == total and summary["algo"] == algo
     assert summary["num_updates"] == (total - learning_starts) // 2
     assert summary["demo_transitions"] > 0 and len(summary["evals"]) == 2
+    # The final evaluation names its failed episodes' seeds; the in-training ones (kept in full) do not.
+    final = summary["final_eval"]
+    assert len(final["failed_seeds"]) == round(final["num_episodes"] * (1 - final["success_rate"]))
+    assert all("failed_seeds" not in e for e in summary["evals"])
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ckpt["global_step"] == total and (ckpt["actor_target"] is None) == (algo == "sac")
 

@@ -30,12 +30,14 @@ def test_evaluation_reports_which_task_terms_held(backend, pick_demos):
         envs.set_stages([1, 1])
         held = evaluate(envs, carry_to_goal, 6, seed=10)
         assert held["success_rate"] > 0
+        assert len(held["failed_seeds"]) == round(6 * (1 - held["success_rate"]))
+        assert set(held["failed_seeds"]) <= set(range(10, 16))
         # This task's success is the placement itself, reached on the terminating step only.
         assert held["ever_true"]["is_obj_placed"] == held["success_rate"]
         assert held["ever_true"]["is_grasped"] == 1.0
         envs.disable_curriculum()
         idle = evaluate(envs, open_and_still, 4, seed=10)
-        assert idle["success_rate"] == 0
+        assert idle["success_rate"] == 0 and idle["failed_seeds"] == [10, 11, 12, 13]
         assert idle["ever_true"]["is_grasped"] == 0 and idle["ever_true"]["is_obj_placed"] == 0
     finally:
         envs.close()
@@ -95,3 +97,26 @@ def test_evaluation_counts_each_env_only_until_its_first_episode_ends():
     assert result["return_mean"] == 0
     assert result["episode_len"] == (1 + 4) / 2
     assert result["ever_true"] == {"is_grasped": 0.0}
+
+
+class AlternatingEnvs:
+    """Env 0's episodes fail at step 3, env 1's succeed at step 2: of episodes seed, seed + 1, ...,
+    the odd ones succeed."""
+    num_envs = 2
+
+    def reset(self, seed):
+        self.t = 0
+        return torch.zeros(2, 1)
+
+    def step(self, actions):
+        self.t += 1
+        success = torch.tensor([False, self.t == 2])
+        done = torch.tensor([self.t == 3, self.t == 2])
+        return VecStep(torch.zeros(2, 1), success.float(), done, torch.zeros(2, dtype=torch.bool),
+                       torch.zeros(2, 1), torch.ones(2, dtype=torch.long), success)
+
+
+def test_evaluation_names_the_seeds_of_the_failed_episodes():
+    """Five episodes over two envs (the last batch runs one): seeds 20, 22, 24 failed."""
+    result = evaluate(AlternatingEnvs(), lambda obs: torch.zeros(2, 1), 5, seed=20)
+    assert result["success_rate"] == 2 / 5 and result["failed_seeds"] == [20, 22, 24]
