@@ -19,7 +19,7 @@ def evaluate_in_training(eval_envs, policy, args, summary: dict, writer, global_
                          all_normal: bool) -> dict:
     """An in-training evaluation (seeds disjoint from the final one's), logged and kept in the summary."""
     result = evaluate(eval_envs, policy, args.eval_episodes, args.eval_seed + TRAIN_EVAL_SEED_OFFSET)
-    del result["failed_seeds"]  # kept for the final evaluation only: the summary holds every in-training one
+    result.pop("failed_seeds", None)  # kept for the final evaluation only: the summary holds every in-training one
     result.update(step=global_step, seconds=seconds, all_normal=all_normal)
     summary["evals"].append(result)
     for key in ("success_rate", "return_mean", "episode_len"):
