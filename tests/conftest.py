@@ -5,21 +5,28 @@ import subprocess
 import sys
 from pathlib import Path
 
-import gymnasium as gym
 import pytest
-import torch
 
-import aced_maniskill  # noqa: F401  (registers the tasks)
-
+# torch, gymnasium and ManiSkill are imported where they are used, not here: pytest-xdist's controller
+# loads this file before it starts any test process, and it runs no test.
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ["PickCubeBinary-v1", "StackCubeBinary-v1"]
 # Columns of the flat state observation that hold contact-based grasp flags.
 GRASP_FLAG_COLUMNS = {"PickCubeBinary-v1": [18], "StackCubeBinary-v1": [18, 19]}
 
-cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="GPU sim needs CUDA")
+
+
+def __getattr__(name):
+    if name == "cuda":  # `from conftest import cuda`, in the test processes only
+        import torch
+
+        return pytest.mark.skipif(not torch.cuda.is_available(), reason="GPU sim needs CUDA")
+    raise AttributeError(name)
 
 
 def make_env(env_id, **kwargs):
+    import gymnasium as gym
+
     kwargs.setdefault("obs_mode", "state")
     return gym.make(env_id, **kwargs)
 
@@ -33,6 +40,8 @@ def leaves(tree, prefix=""):
 
 
 def assert_state_equal(env_state, demo_state, atol=1e-5):
+    import torch
+
     a, b = dict(leaves(env_state)), dict(leaves(demo_state))
     assert a.keys() == b.keys()
     for k in a:
@@ -109,16 +118,16 @@ def usage_error(name, *argv) -> str:
     return message
 
 
-# Seconds each file took in one test process (idle machine, `--durations=0`, summed per file, about the
-# mean of two suite runs). The files run heaviest first (with `--no-loadscope-reorder`), so that the
-# test processes, each taking the next file when it is free, finish close together. A file not listed
-# runs after these.
+# Seconds each file took in one test process (idle machine, `--durations=0`, summed per file; setups
+# include waits for another process's shared demo file). The files run heaviest first (with
+# `--no-loadscope-reorder`), so that the test processes, each taking the next file when it is free,
+# finish close together. A file not listed runs after these.
 FILE_SECONDS = {
-    "test_sac.py": 140, "test_ppo_runs.py": 130, "test_cli.py": 127, "test_sweep.py": 90, "test_demos.py": 70,
-    "test_ppo.py": 66, "test_any_task_training.py": 65, "test_any_task.py": 60, "test_tasks.py": 58,
-    "test_kept_replay.py": 47, "test_forward_curriculum.py": 43, "test_fresh_goals.py": 52,
-    "test_ppo_curriculum.py": 43, "test_signals.py": 37, "test_goals.py": 35, "test_reset_hook.py": 26,
-    "test_updates.py": 22, "test_train_spawn.py": 22, "test_vector_envs.py": 10,
+    "test_sac.py": 145, "test_ppo_runs.py": 127, "test_cli.py": 83, "test_any_task_training.py": 72, "test_sweep.py": 67,
+    "test_tasks.py": 56, "test_ppo.py": 51, "test_fresh_goals.py": 50, "test_signals.py": 45, "test_kept_replay.py": 39,
+    "test_forward_curriculum.py": 37, "test_ppo_curriculum.py": 36, "test_goals.py": 34, "test_any_task.py": 33,
+    "test_demos.py": 32, "test_reset_hook.py": 28, "test_train_spawn.py": 21, "test_updates.py": 10,
+    "test_vector_envs.py": 8,
 }
 
 
@@ -126,9 +135,15 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))  # stable: a file's tests keep their order
 
 
-# In-process runs share this interpreter: one torch thread for all of them (the env workers have the
-# cores), so a run computes the same whatever ran before it.
-torch.set_num_threads(1)
+@pytest.fixture(scope="session", autouse=True)
+def test_process():
+    """Before a test process's first test: our tasks registered, and one torch thread for all the
+    in-process runs (the env workers have the cores), so a run computes the same whatever ran before it."""
+    import torch
+
+    import aced_maniskill  # noqa: F401  (registers the tasks)
+
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
