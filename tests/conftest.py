@@ -15,7 +15,6 @@ TASKS = ["PickCubeBinary-v1", "StackCubeBinary-v1"]
 GRASP_FLAG_COLUMNS = {"PickCubeBinary-v1": [18], "StackCubeBinary-v1": [18, 19]}
 
 
-
 def __getattr__(name):
     if name == "cuda":  # `from conftest import cuda`, in the test processes only
         import torch
