@@ -51,7 +51,8 @@ def behaviour_cloning(
     heldout, train = order[:num_heldout], order[num_heldout:]
     result = BCResult(epochs=0, best_epoch=-1, num_train=len(train), num_heldout=num_heldout)
     best, best_nll = None, float("inf")
-    bar = tqdm(range(epochs), desc="BC", unit="epoch", disable=not progress, leave=False)
+    # disable=None: a bar only on a terminal (in a log file it is one long line of carriage returns).
+    bar = tqdm(range(epochs), desc="BC", unit="epoch", disable=None if progress else True, leave=False)
     for epoch in bar:
         perm = train[torch.randperm(len(train), generator=generator).to(obs.device)]
         total = 0.0

@@ -168,7 +168,8 @@ def generate_demos(
     parts_dir = Path(tempfile.mkdtemp(prefix=".parts-", dir=out.parent))
     start_time = time.time()
     parts, next_seed, successes = [], seed, 0
-    bar = tqdm(total=num_demos, desc=f"{env_id} demos", unit="demo", disable=not progress)
+    # disable=None: a bar only on a terminal (in a log file it is one long line of carriage returns).
+    bar = tqdm(total=num_demos, desc=f"{env_id} demos", unit="demo", disable=None if progress else True)
     try:
         while successes < num_demos:
             # Assume every attempt succeeds, plus a margin; the next round covers any shortfall.

@@ -1,4 +1,6 @@
+import io
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -73,6 +75,26 @@ def test_bc_early_stopping_keeps_the_best_heldout_epoch(pick_demos):
     held = order[: result.num_heldout]
     assert mean_nll(agent.log_prob, obs[held], actions[held]) == pytest.approx(result.heldout_nll[result.best_epoch], abs=1e-5)
 
+
+class _Stream(io.StringIO):
+    def __init__(self, tty: bool):
+        super().__init__()
+        self.tty = tty
+
+    def isatty(self):
+        return self.tty
+
+
+@pytest.mark.parametrize("tty", [True, False])
+def test_bc_progress_bar_only_on_a_terminal(tty, monkeypatch):
+    """A run logging to a file (nohup, a sweep's log) gets no bar: tqdm's carriage-return updates made
+    one ~50 kB line of the log. On a terminal the bar is still drawn."""
+    stream = _Stream(tty)
+    monkeypatch.setattr(sys, "stderr", stream)
+    weight = torch.nn.Parameter(torch.zeros(2))
+    obs, actions = torch.randn(16, 2), torch.randn(16, 2)
+    behaviour_cloning(lambda o, a: -((o * weight - a) ** 2).sum(-1), [weight], obs, actions, epochs=5, progress=True)
+    assert ("BC" in stream.getvalue()) == tty
 
 def test_std_floor_keeps_its_gradient_near_the_floor():
     agent = ppo_aced.Agent(5, 3, min_std=0.1)
