@@ -8,6 +8,8 @@ observation with another desired goal written in, and the success function of th
 gymnasium-robotics' GoalEnv convention (`compute_reward(achieved_goal, desired_goal, info)`).
 """
 
+import copy
+import dataclasses
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -126,6 +128,14 @@ class GoalLayout:
         spec = require_goal_spec(base.spec.id)
         columns = obs_columns(base._get_obs_state_dict(base.get_info()))
         return cls(spec, columns, float(base.goal_thresh))
+
+    def per_object(self) -> "GoalLayout":
+        """This layout with each goal position taken from its own object's achieved position, not in the
+        task's goal shape: HER's goals for StackCube become "both cubes where they ended up" instead of "a
+        stack on the base cube where it ended up", which a failed episode almost never meets."""
+        out = copy.copy(self)
+        out.spec = dataclasses.replace(self.spec, offsets=None)
+        return out
 
     def achieved(self, obs: torch.Tensor) -> torch.Tensor:
         return obs[:, self.achieved_cols]

@@ -91,6 +91,10 @@ class Args:
     (HER's 'future'; 0.8 is the HER paper's k = 4); needs a task with a goal layout"""
     her_demos: bool = False
     """relabel the demo transitions too (at --her-ratio)"""
+    her_goals: Literal["task", "per-object"] = "task"
+    """the goals HER relabels with: "task" keeps the task's goal shape (StackCube: a stack on the base cube where
+    it ended up); "per-object" takes each goal position from its own object (both cubes where they ended up).
+    The same on a one-object task"""
     resample_goal: float = 0.0
     """chance that an env reset to a demo state gets a fresh goal from the task's own distribution"""
     keep_curriculum_replay: bool = False
@@ -223,6 +227,8 @@ def resolve_defaults(args: Args) -> Args:
         if not args.aced:
             raise UsageError("--resample-goal changes the goals of demo-state resets: drop --no-aced")
         require_fresh_goals(args.env_id)
+    if args.her_goals != "task" and not args.her_ratio:
+        raise UsageError(f"--her-goals {args.her_goals} chooses HER's relabelled goals: give --her-ratio too")
     if args.her_demos and not (args.her_ratio and args.demo_replay):
         raise UsageError("--her-demos relabels the demo transitions in replay: give --her-ratio, and keep --demo-replay")
     if args.her_demos and args.keep_curriculum_replay:
@@ -507,8 +513,10 @@ def main(args: Args):
     if args.demo_replay:
         offline_rb = (ReplayBuffer.from_episodes(demos.transitions(), (demos.num_states - 1).tolist(), device)
                       if args.her_demos else ReplayBuffer.from_transitions(demos.transitions(), device))
-    relabel = HindsightRelabeller(GoalLayout(goal_spec(args.env_id), eval_envs.obs_columns(),
-                                             eval_envs.task_attr("goal_thresh")), args.her_ratio) if args.her_ratio else None
+    relabel = None
+    if args.her_ratio:
+        layout = GoalLayout(goal_spec(args.env_id), eval_envs.obs_columns(), eval_envs.task_attr("goal_thresh"))
+        relabel = HindsightRelabeller(layout.per_object() if args.her_goals == "per-object" else layout, args.her_ratio)
     summary = dict(args=asdict(args), algo=args.algo, demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
                    goal_thresh=eval_envs.task_attr("goal_thresh"),

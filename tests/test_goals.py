@@ -215,6 +215,7 @@ def test_mixed_batches_relabel_demo_transitions_only_when_asked(pick_episode_buf
     (["--her-ratio", 1.0], "--her-ratio must lie in [0, 1), got 1.0"),
     (["--her-ratio", 0.8, "--env-id", "PushCube-v1"], "PushCube-v1 has no goal layout"),
     (["--her-demos"], "--her-demos relabels the demo transitions in replay: give --her-ratio"),
+    (["--her-goals", "per-object"], "--her-goals per-object chooses HER's relabelled goals: give --her-ratio too"),
 ])
 def test_bad_her_settings_are_refused_before_any_work(args, message, tmp_path):
     assert message in usage_error("sac_aced", *args, "--runs-dir", tmp_path)
@@ -237,3 +238,70 @@ def test_her_baseline_trains_on_relabelled_rewards(tmp_path, monkeypatch):
     assert len(rewards) > 0 and len(stored) == 256
     assert np.mean(rewards) > 0.2 and stored.mean().item() < 0.05
     assert json.loads((tmp_path / "her" / "summary.json").read_text())["args"]["her_ratio"] == 0.8
+
+
+@pytest.fixture(scope="module")
+def stack_episode_buffer():
+    """Real StackCubeBinary-v1 transitions: one expert episode (it stacks) and one in which the arm
+    stays still (no cube moves: no stack anywhere)."""
+    env = make_env("StackCubeBinary-v1", control_mode="pd_ee_delta_pos")
+    obs, _ = env.reset(seed=0)
+    layout = GoalLayout.of_env(env)
+    buf = ReplayBuffer(1000, obs.shape[1], 4)
+    for seed, steps, still in ((0, 100, False), (1, 30, True)):
+        obs, _ = env.reset(seed=seed)
+        expert = StraightLineExpert.for_env(env.unwrapped)
+        for step in range(steps):
+            action = torch.zeros(1, 4) if still else expert.act()
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            last = terminated | truncated | (step == steps - 1)
+            buf.add(obs, action, reward.float(), next_obs, terminated, done=last)
+            obs = next_obs
+            if last:
+                break
+    env.close()
+    return buf, layout
+
+
+def test_per_object_goals_take_each_position_from_its_own_cube(stack_episode_buffer):
+    """`--her-goals per-object`: a relabelled goal puts each cube where that cube was at the same later
+    step (the task shape puts the top goal one cube above the base cube's position instead), and its
+    reward is the success function on that goal. Where no cube moves, the task shape's relabelled goals
+    are never met and the per-object ones always are."""
+    buf, layout = stack_episode_buffer
+    idx = buf.sample_indices(2000, torch.Generator().manual_seed(0))
+    batch = {key: value[idx] for key, value in buf.data.items()}
+    free, shaped = layout.per_object(), layout
+    per_object = HindsightRelabeller(free, 0.999)(buf, idx, batch, torch.Generator().manual_seed(1))
+    task = HindsightRelabeller(shaped, 0.999)(buf, idx, batch, torch.Generator().manual_seed(1))
+    rows = per_object["relabelled"]
+    assert torch.equal(rows, task["relabelled"]) and rows.float().mean() > 0.99
+    gen = torch.Generator().manual_seed(1)  # the relabellers' draws: which rows, then which later steps
+    assert torch.equal(torch.rand(len(idx), generator=gen) < 0.999, rows)
+    achieved = layout.achieved(buf.data["next_obs"][buf.future_indices(idx[rows], gen)])
+    assert torch.equal(layout.desired(per_object["obs"])[rows], achieved)
+    top_over_base = achieved[:, :3] + torch.tensor([0.0, 0.0, 0.04])
+    torch.testing.assert_close(layout.desired(task["obs"])[rows], torch.cat([achieved[:, :3], top_over_base], 1))
+    for out, lay in ((per_object, free), (task, shaped)):
+        success = lay.success(lay.achieved(out["next_obs"]), lay.desired(out["next_obs"]), out["next_obs"])
+        assert torch.equal(out["rewards"][rows], success[rows].float())
+    still = buf.episode[idx] == buf.episode[idx].max()  # the episode in which the arm stays still
+    assert still.sum() > 100 and (~still).sum() > 100
+    assert per_object["rewards"][rows & still].min() == 1 and task["rewards"][rows & still].max() == 0
+    assert per_object["rewards"].sum() > task["rewards"].sum()
+
+
+@pytest.mark.parametrize("her_goals", ["task", "per-object"])
+def test_the_trainer_relabels_with_the_goals_asked_for(her_goals, tmp_path, monkeypatch):
+    """`--her-goals` reaches the relabeller that training samples with: StackCube's relabelled top goal is
+    one cube above the base goal with "task" and the top cube's own position with "per-object"."""
+    relabellers = []
+    call = HindsightRelabeller.__call__
+    monkeypatch.setattr(HindsightRelabeller, "__call__", lambda self, *a: relabellers.append(self) or call(self, *a))
+    train("sac_aced", "--env-id", "StackCubeBinary-v1", "--no-aced", "--no-demo-replay", "--runs-dir", tmp_path,
+          *SAC_SMOKE, "--steps-per-iteration", 128, "--learning-starts", 128, "--total-timesteps", 256,
+          "--eval-every", 2, "--her-ratio", 0.8, "--her-goals", her_goals)
+    assert relabellers
+    goal = relabellers[0].layout.goal_from_achieved(torch.tensor([[0.1, 0.2, 0.02, 0.3, 0.4, 0.02]]))
+    top = [0.1, 0.2, 0.06] if her_goals == "task" else [0.3, 0.4, 0.02]
+    assert goal[0, 3:].tolist() == pytest.approx(top)
