@@ -96,6 +96,7 @@ def test_bc_progress_bar_only_on_a_terminal(tty, monkeypatch):
     behaviour_cloning(lambda o, a: -((o * weight - a) ** 2).sum(-1), [weight], obs, actions, epochs=5, progress=True)
     assert ("BC" in stream.getvalue()) == tty
 
+
 def test_std_floor_keeps_its_gradient_near_the_floor():
     agent = ppo_aced.Agent(5, 3, min_std=0.1)
     with torch.no_grad():
