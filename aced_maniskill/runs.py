@@ -19,8 +19,8 @@ from aced_maniskill.errors import UsageError, flag
 # Training settings a resume may change, recorded in its entry of the summary's resumed_from: the
 # training envs' cube spawn (widened once a policy has learnt the task's own starts), and the forward
 # curriculum and the kept replay switched on. Until those act (a worker, or every worker, on normal
-# resets) a run trains as one without them, so a resume that switches them on branches a screening
-# cell from another cell's shared prefix instead of training that prefix twice.
+# resets) a run trains as one without them, so a resume that switches them on (or, before they act,
+# off) branches a screening cell from another cell's shared prefix instead of training that prefix twice.
 RESUME_CHANGEABLE_FIELDS = {"train_cube_spawn", "forward_curriculum", "forward_start", "start_pool_size",
                             "start_pool_seed", "keep_curriculum_replay"}
 SWITCHED_ON_BY_RESUME = ("forward_curriculum", "keep_curriculum_replay")
@@ -174,15 +174,25 @@ def converged_at(evals: list[dict]) -> Optional[dict]:
     return None
 
 
+def took_effect(ckpt: dict, name: str) -> bool:
+    """Whether a checkpoint's forward curriculum has drawn a pool seed, or its replay has been kept. Before
+    that the run trained as one without them, so a resume may switch them off: a cell without them
+    branches from the shared prefix of a cell with them."""
+    if name == "forward_curriculum":
+        return ckpt.get("forward") is None or ckpt["forward"]["num_draws"] > 0
+    return ckpt["summary"].get("kept_replay") is not None
+
+
 def check_switched_on(ckpt: dict, args) -> None:
     """What a resume may not change of the forward curriculum and the kept replay: it switches them on,
-    never off; the pool of a checkpoint that has one is its own; and the replay is kept at the step every
-    worker left the curriculum, so a checkpoint past that step cannot start keeping it."""
+    and off only before they acted (`took_effect`); the pool of a checkpoint that has one is its own;
+    and the replay is kept at the step every worker left the curriculum, so a checkpoint past that step
+    cannot start keeping it."""
     old = ckpt["args"]
     for name in SWITCHED_ON_BY_RESUME:
-        if old.get(name) and hasattr(args, name) and not getattr(args, name):
-            raise UsageError(f"the checkpoint ran with {flag(name)}: a resume can switch it on, not off; "
-                             "start a new run without it")
+        if old.get(name) and hasattr(args, name) and not getattr(args, name) and took_effect(ckpt, name):
+            raise UsageError(f"the checkpoint ran with {flag(name)} and it has acted (step {ckpt.get('global_step')}): "
+                             "a resume can switch it on, not off; start a new run without it")
     if old.get("forward_curriculum"):
         for name in ("start_pool_size", "start_pool_seed"):
             if old.get(name) != getattr(args, name):

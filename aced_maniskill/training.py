@@ -53,12 +53,15 @@ class EpisodeTracker:
     @summary.setter
     def summary(self, summary: dict) -> None:
         """The record the tracker writes into: a fresh run's, or a resumed run's from its checkpoint (which
-        lacks the forward curriculum's part when the resume switched it on)."""
+        lacks the forward curriculum's part when the resume switched it on, and keeps one that never
+        started when the resume switched it off)."""
         summary.setdefault("switches", [])
         summary.setdefault("milestones", {})
         summary.setdefault("episodes_per_stage", {})
         if self.forward is not None:
             summary.setdefault("forward_curriculum", dict(started_at=None, history=[]))
+        elif summary.get("forward_curriculum", {}).get("started_at", 0) is None:
+            del summary["forward_curriculum"]
         self._summary = summary
 
     def _forward_on(self) -> np.ndarray:

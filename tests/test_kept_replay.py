@@ -123,10 +123,31 @@ def test_a_resume_switches_on_the_kept_replay_and_the_forward_curriculum(pick_de
     past["controller"] = dict(past["controller"], stages=[0] * len(past["controller"]["stages"]))
     torch.save(past, tmp_path / "past.pt")
     for resume, args, message in (
-        (branch, ["--no-forward-curriculum"], "ran with --forward-curriculum: a resume can switch it on, not off"),
-        (branch, ["--no-keep-curriculum-replay"], "ran with --keep-curriculum-replay: a resume can switch it on"),
+        (branch, ["--no-forward-curriculum"], "ran with --forward-curriculum and it has acted (step 512)"),
+        (branch, ["--no-keep-curriculum-replay"], "ran with --keep-curriculum-replay and it has acted (step 512)"),
         (branch, ["--start-pool-size", 60], "--start-pool-size 60 differs from the checkpoint's 50"),
         (tmp_path / "past.pt", ["--keep-curriculum-replay"], "this checkpoint (step 128) is past it"),
     ):
         assert message in usage_error("sac_aced", *common, "--run-name", "refused", "--resume", resume, *args)
     assert not (tmp_path / "refused").exists()
+
+
+def test_a_resume_switches_both_off_before_they_act(pick_demos, tmp_path):
+    """The other branch: a cell without the forward curriculum and the kept replay from a prefix of a cell
+    with both, saved before either acted (no pool seed drawn, nothing kept: the switch is at step 256).
+    The branch then runs as a run without them: it passes the switch and keeps nothing, draws nothing."""
+    common = ["--demo-path", pick_demos[0], "--runs-dir", tmp_path]
+    train("sac_aced", *common, "--run-name", "prefix", *KEPT, "--forward-curriculum", "--forward-start", "per_worker",
+          "--total-timesteps", 128)
+    prefix = torch.load(tmp_path / "prefix" / "checkpoint.pt", weights_only=False)
+    assert prefix["forward"]["num_draws"] == 0 and prefix["summary"]["kept_replay"] is None
+    assert prefix["summary"]["forward_curriculum"]["started_at"] is None
+    train("sac_aced", *common, "--run-name", "branch", "--resume", tmp_path / "prefix" / "checkpoint.pt",
+          "--no-forward-curriculum", "--no-keep-curriculum-replay", "--total-timesteps", 512)
+    ckpt = torch.load(tmp_path / "branch" / "checkpoint.pt", weights_only=False)
+    summary = ckpt["summary"]
+    assert summary["milestones"]["all_normal"]["step"] == 256
+    assert ckpt["forward"] is None and "forward_curriculum" not in summary
+    assert summary["kept_replay"] is None and ckpt["offline"] is None and ckpt["buffer"]["size"] == 512
+    assert summary["resumed_from"][-1]["changed"] == {
+        "forward_curriculum": [True, False], "keep_curriculum_replay": [True, False]}
