@@ -53,8 +53,8 @@ class EpisodeTracker:
     @summary.setter
     def summary(self, summary: dict) -> None:
         """The record the tracker writes into: a fresh run's, or a resumed run's from its checkpoint (which
-        lacks the forward curriculum's part when the resume switched it on, and keeps one that never
-        started when the resume switched it off)."""
+        lacks the forward curriculum's part when the resume switched it on, and has an empty one, dropped
+        here, when the resume switched it off before it started)."""
         summary.setdefault("switches", [])
         summary.setdefault("milestones", {})
         summary.setdefault("episodes_per_stage", {})
