@@ -74,6 +74,31 @@ def check_args(args) -> None:
         if not 0 < spawn <= MAX_CUBE_SPAWN:
             raise UsageError(f"--train-cube-spawn must lie in (0, {MAX_CUBE_SPAWN}] m (the task's own square is "
                              f"0.1; farther out the arm cannot reach the corners), got {spawn}")
+    when_solved = getattr(args, "train_cube_spawn_when_solved", None)
+    if when_solved is not None:
+        if spawn is None:
+            raise UsageError("--train-cube-spawn-when-solved says when the training spawn widens to --train-cube-spawn: "
+                             "give --train-cube-spawn too")
+        if not args.forward_curriculum:
+            raise UsageError("--train-cube-spawn-when-solved waits on the forward curriculum's pool: give "
+                             "--forward-curriculum too")
+        if not 0 <= when_solved <= 1:
+            raise UsageError(f"--train-cube-spawn-when-solved is a fraction of the pool: it must lie in [0, 1], "
+                             f"got {when_solved}")
+
+
+def training_spawn(args) -> Optional[float]:
+    """The cube spawn the training envs start with: --train-cube-spawn, or the task's own while it waits
+    on --train-cube-spawn-when-solved."""
+    if getattr(args, "train_cube_spawn_when_solved", None) is not None:
+        return None
+    return getattr(args, "train_cube_spawn", None)
+
+
+def spawn_widening(args) -> Optional[tuple[float, float]]:
+    """(half-size, pool solved fraction) of a training spawn widened mid-run, None if it is not."""
+    when_solved = getattr(args, "train_cube_spawn_when_solved", None)
+    return None if when_solved is None else (args.train_cube_spawn, when_solved)
 
 
 def load_run_demos(args, needed: bool, device, c_max: Optional[int]) -> tuple[Optional[Path], Optional[DemoSet]]:

@@ -167,9 +167,11 @@ def set_rng_state(state: dict, envs=None) -> None:
 
 
 def converged_at(evals: list[dict]) -> Optional[dict]:
-    """First evaluation with success >= 0.9 on it and the one before, every worker off the curriculum."""
+    """First evaluation with success >= 0.9 on it and the one before, every worker off the curriculum and
+    the training spawn widened where it waits to (both evaluations after it)."""
     for prev, cur in zip(evals, evals[1:]):
-        if prev["success_rate"] >= 0.9 and cur["success_rate"] >= 0.9 and cur["all_normal"]:
+        if (prev["success_rate"] >= 0.9 and cur["success_rate"] >= 0.9 and cur["all_normal"]
+                and not prev.get("spawn_pending") and not cur.get("spawn_pending")):
             return cur
     return None
 
@@ -218,13 +220,16 @@ def restore_curricula(ckpt: dict, args, controller=None, forward=None) -> dict:
     """Both trainers' resume of the curricula: the reverse curriculum's controller and the forward
     curriculum's pool from the checkpoint (a fresh pool where the checkpoint had none), and the settings
     this resume changes (`changed_on_resume`). A widened spawn means the pool's seeds now start
-    elsewhere, so their histories are forgotten."""
+    elsewhere, so their histories are forgotten (not while a widening still waits on the pool: the
+    envs then keep the task's spawn)."""
     if controller is not None:
         controller.load_state_dict(ckpt["controller"])
     changed = changed_on_resume(ckpt["args"], args)
     if forward is not None and ckpt.get("forward") is not None:
         forward.load_state_dict(ckpt["forward"])
-        if "train_cube_spawn" in changed:
+        waiting = (getattr(args, "train_cube_spawn_when_solved", None) is not None
+                   and ckpt["summary"].get("spawn_widened") is None)
+        if "train_cube_spawn" in changed and not waiting:
             forward.forget()
     return changed
 

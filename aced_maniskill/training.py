@@ -16,11 +16,14 @@ from aced_maniskill.vector_envs import VecStep, evaluate
 
 @torch.no_grad()
 def evaluate_in_training(eval_envs, policy, args, summary: dict, writer, global_step: int, seconds: float,
-                         all_normal: bool) -> dict:
-    """An in-training evaluation (seeds disjoint from the final one's), logged and kept in the summary."""
+                         all_normal: bool, spawn_pending: bool = False) -> dict:
+    """An in-training evaluation (seeds disjoint from the final one's), logged and kept in the summary.
+    `spawn_pending`: the training spawn is still to widen, so the run cannot have converged yet."""
     result = evaluate(eval_envs, policy, args.eval_episodes, args.eval_seed + TRAIN_EVAL_SEED_OFFSET)
     result.pop("failed_seeds", None)  # kept for the final evaluation only: the summary holds every in-training one
     result.update(step=global_step, seconds=seconds, all_normal=all_normal)
+    if spawn_pending:
+        result["spawn_pending"] = True
     summary["evals"].append(result)
     for key in ("success_rate", "return_mean", "episode_len"):
         writer.add_scalar(f"eval/{key}", result[key], global_step)
@@ -33,10 +36,15 @@ class EpisodeTracker:
     """`controller=None` trains from the task's own initial states only (every episode is normal).
     With a `forward` curriculum, normal resets start from its pool seeds: once every curriculum worker
     is on normal resets (forward_start "all_normal", RFCL's switch), or for each env as soon as the
-    worker it runs next is ("per_worker"); from the start without a reverse curriculum."""
+    worker it runs next is ("per_worker"); from the start without a reverse curriculum.
+
+    `widen_spawn` (half-size, solved fraction): the training envs' cube spawn widens to half-size once
+    that fraction of the forward pool is solved (the task's own starts learnt first), and the pool's
+    histories, of starts that no longer occur, are forgotten."""
 
     def __init__(self, envs, controller: Optional[CurriculumController], c_max: int, summary: dict,
-                 forward: Optional[ForwardCurriculum] = None, forward_start: str = "all_normal"):
+                 forward: Optional[ForwardCurriculum] = None, forward_start: str = "all_normal",
+                 widen_spawn: Optional[tuple[float, float]] = None):
         self.envs = envs
         self.controller = controller
         self.c_max = c_max
@@ -44,6 +52,7 @@ class EpisodeTracker:
         self._period = defaultdict(lambda: [0, 0.0, 0.0])  # stage -> [episodes, successes, return sum]
         self.forward, self.forward_start = forward, forward_start
         self._start_seeds = np.full(envs.num_envs, -1, dtype=np.int64)  # pushed for each env's next normal reset
+        self.widen_spawn = widen_spawn
         self.summary = summary
 
     @property
@@ -89,11 +98,30 @@ class EpisodeTracker:
     def all_normal(self) -> bool:
         return self.controller is None or self.controller.all_normal
 
+    @property
+    def spawn_pending(self) -> bool:
+        """A spawn widening that has not happened yet."""
+        return self.widen_spawn is not None and self.summary.get("spawn_widened") is None
+
+    def _widen_spawn_if_due(self, global_step: int) -> None:
+        half_size, solved_at = self.widen_spawn
+        solved = self.summary["forward_curriculum"]["solved_fraction"]
+        if solved < solved_at:
+            return
+        # Episodes under way finish from their narrow starts: at most one per env is recorded after the forget.
+        self.envs.set_cube_spawn_half_size(half_size)
+        self.forward.forget()
+        self.summary["spawn_widened"] = dict(step=global_step, solved_fraction=solved, half_size=half_size)
+        print(f"forward pool {solved:.0%} solved: training cube spawn widened to {half_size} m at step {global_step}",
+              flush=True)
+
     def reset(self, seed: Optional[int]) -> torch.Tensor:
         """Start every env's episode: from its worker's stage, seeded `seed + i`, or (seed None,
         after a resume) from the envs' restored RNG streams."""
         if self.controller is not None:
             self.envs.set_stages(self.controller.first_stages())
+        if self.widen_spawn is not None and not self.spawn_pending:  # a resumed run widened before
+            self.envs.set_cube_spawn_half_size(self.widen_spawn[0])
         if seed is None:  # a resumed run's envs start fresh episodes: from pool seeds where due
             self._push_start_seeds(range(self.envs.num_envs))
         obs = self.envs.reset(seed=None if seed is None else [seed + i for i in range(self.envs.num_envs)])
@@ -154,6 +182,8 @@ class EpisodeTracker:
                 stats = self.forward.stats()
                 record.update(stats)
                 record["history"].append([global_step, stats["solved_fraction"], stats["effective_size"]])
+                if self.spawn_pending:
+                    self._widen_spawn_if_due(global_step)
         return switches
 
     def _note_milestones(self, global_step: int, seconds: float) -> None:
@@ -205,6 +235,8 @@ class EpisodeTracker:
         parts = []
         if self.forward is not None and self.summary["forward_curriculum"]["started_at"] is not None:
             parts.append(f"pool solved {self.summary['forward_curriculum']['solved_fraction']:.0%}")
+        if self.widen_spawn is not None and not self.spawn_pending:
+            parts.append(f"spawn {self.widen_spawn[0]}")
         if self.controller is not None:
             counts = self.controller.stage_counts()
             hist = " ".join(f"s{s}:{counts[s]}" for s in range(1, self.c_max + 1) if counts[s])

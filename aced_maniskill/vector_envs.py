@@ -219,6 +219,9 @@ class CpuVectorEnv(_StageCache):
     def set_resample_goal_prob(self, prob: float) -> None:
         self.envs.call("set_resample_goal_prob", prob)
 
+    def set_cube_spawn_half_size(self, half_size: float) -> None:
+        self.envs.call("set_cube_spawn_half_size", half_size)
+
     def task_attr(self, name: str, default=None):
         """An attribute of the task in the first worker (e.g. goal_thresh), or `default` where the
         task has none (get_attr would raise in every worker, and a worker that raises exits)."""
@@ -301,6 +304,9 @@ class GpuVectorEnv(_StageCache):
 
     def set_resample_goal_prob(self, prob: float) -> None:
         self.base.set_resample_goal_prob(prob)
+
+    def set_cube_spawn_half_size(self, half_size: float) -> None:
+        self.base.set_cube_spawn_half_size(half_size)
 
     def task_attr(self, name: str, default=None):
         return getattr(self.base, name, default)

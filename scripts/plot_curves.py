@@ -70,6 +70,10 @@ def plot(args: Args):
         if entry.get("changed"):
             change = ", ".join(f"--{k.replace('_', '-')} {new}" for k, (_, new) in entry["changed"].items())
             ax1.axvline(entry["step"], c="black", ls="--", lw=1, label=f"resumed with {change}")
+    widened = summary.get("spawn_widened")
+    if widened:
+        ax1.axvline(widened["step"], c="tab:brown", ls="--", lw=1,
+                    label=f"training spawn widened to {widened['half_size']} m (pool {widened['solved_fraction']:.0%} solved)")
     if summary.get("steps_to_convergence"):
         ax1.axvline(summary["steps_to_convergence"], c="green", ls=":", label="convergence")
     ax1.set_ylabel("success rate")

@@ -29,7 +29,9 @@ from aced_maniskill.runs import (
     StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
     save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
 )
-from aced_maniskill.config import check_args, curriculum_workers, forward_curriculum, load_run_demos, task_defaults
+from aced_maniskill.config import (
+    check_args, curriculum_workers, forward_curriculum, load_run_demos, spawn_widening, task_defaults, training_spawn,
+)
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
 
@@ -55,6 +57,9 @@ class Args:
     train_cube_spawn: Optional[float] = None
     """PickCubeBinary-v1: half-size (m) of the cube's spawn square in the training envs (the task's is
     0.1; evaluations keep it): normal and forward-curriculum starts with the cube farther out"""
+    train_cube_spawn_when_solved: Optional[float] = None
+    """widen the training spawn to --train-cube-spawn only once this fraction of the forward curriculum's pool
+    is solved (the task's own starts first; 0: as soon as the pool draws); default: from the start"""
 
     # Demos and ACED
     demo_path: Optional[str] = None
@@ -190,7 +195,7 @@ def resolve_defaults(args: Args) -> Args:
 def make_env(args: Args, num_envs: int, seed: int, train: bool, video_dir: Optional[str] = None):
     return make_vector_env(args.sim_backend, args.env_id, num_envs, seed,
                            env_kwargs(args.control_mode, goal_thresh=args.goal_thresh,
-                                      cube_spawn_half_size=args.train_cube_spawn if train else None),
+                                      cube_spawn_half_size=training_spawn(args) if train else None),
                            autoreset=train, video_dir=video_dir)
 
 
@@ -373,7 +378,8 @@ def main(args: Args):
     envs = make_env(args, args.num_envs, args.seed, train=True)
     if args.aced:
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
-    tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start)
+    tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start,
+                             widen_spawn=spawn_widening(args))
 
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
@@ -462,7 +468,7 @@ def main(args: Args):
             status = f"it {iteration}/{num_iterations} step {global_step} SPS {sps} {tracker.status(period)}"
             if iteration % args.eval_every == 0 or iteration == num_iterations:
                 result = evaluate_in_training(eval_envs, policy, args, summary, writer, global_step, elapsed(),
-                                              tracker.all_normal)
+                                              tracker.all_normal, tracker.spawn_pending)
                 status += f" | eval success {result['success_rate']:.2f}"
             print(status, flush=True)
             if iteration % args.save_every == 0:

@@ -25,7 +25,9 @@ from torch.nn import functional as F
 from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.bc import behaviour_cloning
-from aced_maniskill.config import check_args, curriculum_workers, forward_curriculum, load_run_demos, task_defaults
+from aced_maniskill.config import (
+    check_args, curriculum_workers, forward_curriculum, load_run_demos, spawn_widening, task_defaults, training_spawn,
+)
 from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
@@ -61,6 +63,9 @@ class Args:
     train_cube_spawn: Optional[float] = None
     """PickCubeBinary-v1: half-size (m) of the cube's spawn square in the training envs (the task's is
     0.1; evaluations keep it): normal and forward-curriculum starts with the cube farther out"""
+    train_cube_spawn_when_solved: Optional[float] = None
+    """widen the training spawn to --train-cube-spawn only once this fraction of the forward curriculum's pool
+    is solved (the task's own starts first; 0: as soon as the pool draws); default: from the start"""
 
     # Demos and ACED
     demo_path: Optional[str] = None
@@ -241,7 +246,7 @@ def resolve_defaults(args: Args) -> Args:
 def make_env(args: Args, num_envs: int, seed: int, train: bool, video_dir: Optional[str] = None):
     return make_vector_env(args.sim_backend, args.env_id, num_envs, seed,
                            env_kwargs(args.control_mode, goal_thresh=args.goal_thresh,
-                                      cube_spawn_half_size=args.train_cube_spawn if train else None),
+                                      cube_spawn_half_size=training_spawn(args) if train else None),
                            autoreset=train, video_dir=video_dir)
 
 
@@ -537,7 +542,8 @@ def main(args: Args):
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
         if args.resample_goal:
             envs.set_resample_goal_prob(args.resample_goal)
-    tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start)
+    tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start,
+                             widen_spawn=spawn_widening(args))
 
     if ckpt is not None:
         learner.load_state_dict(ckpt)
@@ -628,7 +634,7 @@ def main(args: Args):
                 status += f" Q {stats['q_mean']:.3f}"
             if iteration % args.eval_every == 0 or iteration == num_iterations:
                 result = evaluate_in_training(eval_envs, policy, args, summary, writer, global_step, elapsed(),
-                                              tracker.all_normal)
+                                              tracker.all_normal, tracker.spawn_pending)
                 status += f" | eval success {result['success_rate']:.2f}"
             print(status, flush=True)
             if iteration % args.save_every == 0:

@@ -51,6 +51,10 @@ class PickCubeBinaryEnv(BinaryCubeEnv):
         self.cube_spawn_half_size = cube_spawn_half_size
         super().__init__(*args, **kwargs)
 
+    def set_cube_spawn_half_size(self, half_size: float) -> None:
+        """The spawn square of the episodes that start from here on (a training spawn widened mid-run)."""
+        self.cube_spawn_half_size = float(half_size)
+
     def _load_scene(self, options: dict):
         self._load_table()
         self.cube = self._build_cube("cube", color=[1, 0, 0, 1], x=0.0)

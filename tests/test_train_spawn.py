@@ -97,3 +97,146 @@ def test_the_learning_curve_marks_a_resume_that_widened_the_spawn(tmp_path):
     assert list(by_label["eval success, before"].get_ydata()) == pytest.approx([0.8, 0.9])
     assert list(by_label["eval success (true initial states)"].get_xdata()) == [30]
     assert list(by_label["resumed with --train-cube-spawn 0.2"].get_xdata()) == [20, 20]
+
+
+class _SpawnRecordingEnvs:
+    """The slice of a vector env EpisodeTracker talks to, recording the spawn it is set to."""
+
+    def __init__(self, num_envs):
+        self.num_envs, self.spawns, self.resets = num_envs, [], 0
+
+    def set_stages(self, stages):
+        pass
+
+    def set_next_start_seeds(self, seeds):
+        pass
+
+    def set_cube_spawn_half_size(self, half_size):
+        self.spawns.append(half_size)
+
+    def reset(self, seed=None):
+        self.resets += 1
+        return torch.zeros(self.num_envs, 1)
+
+
+def test_the_spawn_widens_once_when_the_pool_is_solved_enough_and_a_resume_keeps_it():
+    """--train-cube-spawn-when-solved 0.5 on a pool of 4 seeds: not at 1 solved seed, once at 2 (the
+    pool's histories forgotten), never again; a tracker resumed from that summary resets its envs with
+    the wide spawn, one resumed from before the widening does not. Fails if the trigger compares the
+    wrong way or on the wrong figure, fires twice, keeps the stale histories, or a resume starts narrow."""
+    import copy
+
+    from aced_maniskill.forward_curriculum import HISTORY, ForwardCurriculum
+    from aced_maniskill.training import EpisodeTracker
+
+    envs, forward = _SpawnRecordingEnvs(2), ForwardCurriculum(range(4), seed=0)
+    tracker = EpisodeTracker(envs, None, 5, {}, forward, widen_spawn=(0.2, 0.5))
+    tracker.reset(seed=0)
+    assert envs.spawns == [] and tracker.spawn_pending
+    tracker.end_iteration(10, 1.0)  # the pool starts (no reverse curriculum): nothing solved
+    forward.history[0] = 1
+    tracker.end_iteration(20, 2.0)
+    before = copy.deepcopy(tracker.summary)
+    assert envs.spawns == [] and tracker.spawn_pending and "spawn" not in tracker.status({})
+    forward.history[1, 1:] = 1  # 4 of 5: q = 0.8 >= 0.75, solved
+    tracker.end_iteration(30, 3.0)
+    assert envs.spawns == [0.2] and not forward.history.any() and not tracker.spawn_pending
+    assert tracker.summary["spawn_widened"] == dict(step=30, solved_fraction=0.5, half_size=0.2)
+    assert "spawn 0.2" in tracker.status({})
+    forward.history[:] = np.ones(HISTORY)
+    tracker.end_iteration(40, 4.0)
+    assert envs.spawns == [0.2]
+    for summary, expected in ((tracker.summary, [0.2]), (before, [])):
+        resumed_envs = _SpawnRecordingEnvs(2)
+        resumed = EpisodeTracker(resumed_envs, None, 5, {}, ForwardCurriculum(range(4), seed=0), widen_spawn=(0.2, 0.5))
+        resumed.summary = summary
+        resumed.reset(seed=None)
+        assert resumed_envs.spawns == expected and resumed.spawn_pending == (not expected)
+
+
+def test_convergence_waits_for_two_evaluations_after_the_widening():
+    from aced_maniskill.runs import converged_at
+
+    evals = [dict(success_rate=0.95, all_normal=True, spawn_pending=True, step=1),
+             dict(success_rate=0.95, all_normal=True, step=2), dict(success_rate=0.95, all_normal=True, step=3)]
+    assert converged_at(evals)["step"] == 3
+    assert converged_at(evals[:2]) is None
+    assert converged_at([dict(e, spawn_pending=True) for e in evals]) is None
+
+
+def test_a_live_widening_reaches_every_worker():
+    """set_cube_spawn_half_size on a CPU vector env: its next resets equal a vector env built with that
+    spawn (and differ from the narrow one's). Fails if the call stops short of the task in a worker."""
+    from aced_maniskill.vector_envs import env_kwargs, make_vector_env
+
+    seeds = [3, 4]
+    live, wide, narrow = (make_vector_env("cpu", "PickCubeBinary-v1", 2, 0, env_kwargs("pd_ee_delta_pos",
+                                                                                        cube_spawn_half_size=h))
+                          for h in (None, 0.2, None))
+    try:
+        live.set_cube_spawn_half_size(0.2)
+        obs_live, obs_wide, obs_narrow = (envs.reset(seed=seeds) for envs in (live, wide, narrow))
+    finally:
+        for envs in (live, wide, narrow):
+            envs.close()
+    assert torch.equal(obs_live, obs_wide) and not torch.equal(obs_live, obs_narrow)
+
+
+def test_both_trainers_widen_when_the_pool_allows_and_a_resume_starts_wide(tmp_path, monkeypatch):
+    """The flags end to end, with a random policy (which solves nothing): at --train-cube-spawn-when-solved 0
+    the training envs are built narrow and widen at the first iteration the pool draws, and the run resumes
+    wide; at 1 they never widen and every evaluation is marked as before the widening (so it cannot converge)."""
+    import json
+
+    from aced_maniskill.vector_envs import CpuVectorEnv
+    from conftest import train
+
+    built, set_to = [], []
+    init, setter = CpuVectorEnv.__init__, CpuVectorEnv.set_cube_spawn_half_size
+
+    def recording_init(self, env_id, num_envs, seed, kwargs, autoreset=True, video_dir=None):
+        if autoreset:  # the training envs
+            built.append(kwargs.get("cube_spawn_half_size"))
+        init(self, env_id, num_envs, seed, kwargs, autoreset, video_dir)
+
+    def recording_setter(self, half_size):
+        set_to.append(half_size)
+        setter(self, half_size)
+
+    monkeypatch.setattr(CpuVectorEnv, "__init__", recording_init)
+    monkeypatch.setattr(CpuVectorEnv, "set_cube_spawn_half_size", recording_setter)
+    common = ["--no-aced", "--forward-curriculum", "--start-pool-size", 50, "--train-cube-spawn", 0.2,
+              "--runs-dir", tmp_path, "--num-envs", 2, "--eval-every", 1, "--eval-episodes", 1,
+              "--final-eval-episodes", 1, "--num-eval-envs", 1]
+    sac = ["--no-demo-replay", "--demo-path", tmp_path / "missing.h5", "--steps-per-iteration", 128,
+           "--learning-starts", 128, "--batch-size", 32, "--hidden", 16, 16]
+    for name, extra, steps in ((SAC, sac, 256), (PPO, ["--num-steps", 64, "--update-epochs", 1], 256)):
+        log = train(name, *common, *extra, "--total-timesteps", steps, "--train-cube-spawn-when-solved", 0,
+                    "--run-name", f"{name}_now")
+        summary = json.loads((tmp_path / f"{name}_now" / "summary.json").read_text())
+        first = summary["forward_curriculum"]["history"][0][0]
+        assert summary["spawn_widened"] == dict(step=first, solved_fraction=0.0, half_size=0.2)
+        assert "training cube spawn widened to 0.2 m" in log and "spawn 0.2" in log
+        assert not any(e.get("spawn_pending") for e in summary["evals"])
+        assert (built, set_to) == ([None], [0.2])
+        train(name, *common, *extra, "--total-timesteps", steps, "--run-name", f"{name}_resumed",
+              "--resume", tmp_path / f"{name}_now" / "checkpoint.pt")
+        assert (built, set_to) == ([None, None], [0.2, 0.2])
+        train(name, *common, *extra, "--total-timesteps", steps, "--train-cube-spawn-when-solved", 1,
+              "--run-name", f"{name}_never")
+        summary = json.loads((tmp_path / f"{name}_never" / "summary.json").read_text())
+        assert "spawn_widened" not in summary and all(e["spawn_pending"] for e in summary["evals"])
+        assert (built, set_to) == ([None, None, None], [0.2, 0.2])
+        built.clear(), set_to.clear()
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--train-cube-spawn-when-solved", 0.5, "--forward-curriculum"], "give --train-cube-spawn too"),
+    (["--train-cube-spawn-when-solved", 0.5, "--train-cube-spawn", 0.2], "give --forward-curriculum too"),
+    (["--train-cube-spawn-when-solved", 1.5, "--train-cube-spawn", 0.2, "--forward-curriculum"],
+     "it must lie in [0, 1], got 1.5"),
+])
+def test_a_widening_without_its_parts_is_refused(argv, message, tmp_path):
+    for name in (SAC, PPO):
+        assert message in usage_error(name, *argv, "--runs-dir", tmp_path)
+    assert not any(tmp_path.iterdir())
