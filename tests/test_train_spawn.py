@@ -208,9 +208,11 @@ def test_both_trainers_widen_when_the_pool_allows_and_a_resume_starts_wide(tmp_p
     common = ["--no-aced", "--forward-curriculum", "--start-pool-size", 50, "--train-cube-spawn", 0.2,
               "--runs-dir", tmp_path, "--num-envs", 2, "--eval-every", 1, "--eval-episodes", 1,
               "--final-eval-episodes", 1, "--num-eval-envs", 1]
-    sac = ["--no-demo-replay", "--demo-path", tmp_path / "missing.h5", "--steps-per-iteration", 128,
-           "--learning-starts", 128, "--batch-size", 32, "--hidden", 16, 16]
-    for name, extra, steps in ((SAC, sac, 256), (PPO, ["--num-steps", 64, "--update-epochs", 1], 256)):
+    # No demos read (a fresh clone would generate the default file for PPO's BC).
+    common += ["--demo-path", tmp_path / "missing.h5"]
+    sac = ["--no-demo-replay", "--steps-per-iteration", 128, "--learning-starts", 128, "--batch-size", 32,
+           "--hidden", 16, 16]
+    for name, extra, steps in ((SAC, sac, 256), (PPO, ["--no-bc", "--num-steps", 64, "--update-epochs", 1], 256)):
         log = train(name, *common, *extra, "--total-timesteps", steps, "--train-cube-spawn-when-solved", 0,
                     "--run-name", f"{name}_now")
         summary = json.loads((tmp_path / f"{name}_now" / "summary.json").read_text())
