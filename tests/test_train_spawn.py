@@ -242,3 +242,25 @@ def test_a_widening_without_its_parts_is_refused(argv, message, tmp_path):
     for name in (SAC, PPO):
         assert message in usage_error(name, *argv, "--runs-dir", tmp_path)
     assert not any(tmp_path.iterdir())
+
+
+def test_a_resume_that_changes_the_spawn_keeps_the_pool_while_the_widening_waits():
+    """--resume with another --train-cube-spawn: the pool's histories are the task's own starts' until the
+    widening, so they stay; after it they are forgotten. Fails if the resume clears the pool before the
+    widening (the solved fraction it waits on would start again) or keeps it after."""
+    from types import SimpleNamespace
+
+    from aced_maniskill.forward_curriculum import ForwardCurriculum
+    from aced_maniskill.runs import restore_curricula
+
+    forward = ForwardCurriculum(range(10), seed=3)
+    for _ in range(6):
+        forward.record(forward.draw(), True)
+    args = SimpleNamespace(train_cube_spawn=0.2, train_cube_spawn_when_solved=0.5, seed=0)
+    for summary, kept in (({}, True), (dict(spawn_widened=dict(step=5, solved_fraction=0.5, half_size=0.15)), False)):
+        ckpt = dict(args=dict(train_cube_spawn=0.15, train_cube_spawn_when_solved=0.5, seed=0),
+                    forward=forward.state_dict(), summary=summary)
+        restored = ForwardCurriculum(range(10), seed=0)
+        assert restore_curricula(ckpt, args, forward=restored) == {"train_cube_spawn": [0.15, 0.2]}
+        assert (restored.history == (forward.history if kept else 0)).all()
+    assert forward.history.any()
