@@ -2,6 +2,7 @@
 training uses), side by side for several widths, with and without LayerNorm in the critics.
 
     python scripts/benchmark_sac_updates.py --seconds 5
+    python scripts/benchmark_sac_updates.py --compile   # also torch.compile'd networks, the ratio beside
 
 An off-policy run's wall time is env steps / env steps-per-second plus env steps x UTD / updates-per-second
 (less where updates overlap the CPU workers' stepping), so this decides the UTD a run can afford.
@@ -30,9 +31,12 @@ class Args:
     obs_dim: int = 42
     action_dim: int = 4
     threads: int = 1
+    compile: bool = False
+    """also time each configuration with its networks' forwards under torch.compile (the update is
+    overhead-bound here: this says whether fusing kernels pays), printing the ratio to eager"""
 
 
-def rate(hidden, layer_norm, num_q, args) -> float:
+def rate(hidden, layer_norm, num_q, args, compiled: bool = False) -> float:
     """Updates/s of sac_aced.py's own update (critics, actor, temperature, Polyak targets) on a
     half-demo, half-online batch, as training samples it."""
     torch.manual_seed(0)
@@ -41,6 +45,12 @@ def rate(hidden, layer_norm, num_q, args) -> float:
     rb = ReplayBuffer(100_000, args.obs_dim, args.action_dim)
     rb.add(torch.randn(50_000, args.obs_dim), torch.rand(50_000, args.action_dim) * 2 - 1, torch.zeros(50_000),
            torch.randn(50_000, args.obs_dim), torch.zeros(50_000, dtype=torch.bool))
+    if compiled:
+        torch._dynamo.reset()  # each configuration's networks are new objects: start from an empty cache
+        for net in (learner.actor, learner.qf, learner.qf_target):
+            net.forward = torch.compile(net.forward)
+        for _ in range(10):  # compile (forward and backward graphs) before the clock starts
+            learner.update(sample_mixed(rb, rb, args.batch_size, 0.5))
     n, start = 0, time.time()
     while time.time() - start < args.seconds:
         learner.update(sample_mixed(rb, rb, args.batch_size, 0.5))
@@ -56,4 +66,8 @@ if __name__ == "__main__":
         for layer_norm in (True, False):
             for num_q in (2, 10) if hidden == (256, 256) and layer_norm else (2,):
                 r = rate(hidden, layer_norm, num_q, args)
-                print(f"  hidden {hidden}, LayerNorm {layer_norm}, {num_q} critics: {r:.0f} updates/s", flush=True)
+                line = f"  hidden {hidden}, LayerNorm {layer_norm}, {num_q} critics: {r:.0f} updates/s"
+                if args.compile:
+                    c = rate(hidden, layer_norm, num_q, args, compiled=True)
+                    line += f", torch.compile {c:.0f} ({c / r:.2f}x)"
+                print(line, flush=True)
