@@ -46,7 +46,7 @@ def rate(hidden, layer_norm, num_q, args, compiled: bool = False) -> float:
     rb.add(torch.randn(50_000, args.obs_dim), torch.rand(50_000, args.action_dim) * 2 - 1, torch.zeros(50_000),
            torch.randn(50_000, args.obs_dim), torch.zeros(50_000, dtype=torch.bool))
     if compiled:
-        torch._dynamo.reset()  # each configuration's networks are new objects: start from an empty cache
+        torch.compiler.reset()  # each configuration's networks are new objects: start from an empty cache
         for net in (learner.actor, learner.qf, learner.qf_target):
             net.forward = torch.compile(net.forward)
         for _ in range(10):  # compile (forward and backward graphs) before the clock starts
