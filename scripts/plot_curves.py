@@ -1,6 +1,7 @@
 """Plot a run's learning curves from its TensorBoard logs: evaluation success from the true
-initial states (with the forward curriculum's fraction of its start pool solved, when it ran), and
-the fraction of curriculum workers in each stage, against env steps.
+initial states (with the forward curriculum's fraction of its start pool solved, when it ran, and a
+line at every resume), and the fraction of curriculum workers in each stage (with ACED), against env
+steps.
 
     python scripts/plot_curves.py runs/<run-name> --out docs/<name>.png
 """
@@ -46,7 +47,15 @@ def plot(args: Args):
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     c_max = summary.get("args", {}).get("c_max", 5)
 
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7), sharex=True, gridspec_kw=dict(height_ratios=[3, 2]))
+    # Curriculum workers per stage (runs from before W workers logged envs per stage); a run without
+    # ACED logged none and gets the success panel alone.
+    tag = "workers" if "curriculum/workers_in_stage_1" in acc.Tags()["scalars"] else "envs"
+    curves = {s: scalars(acc, f"curriculum/{tag}_in_stage_{s}") for s in range(c_max + 1)}
+    if curves[1][0]:
+        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7), sharex=True, gridspec_kw=dict(height_ratios=[3, 2]))
+    else:
+        fig, ax1 = plt.subplots(figsize=(8, 4.5))
+        ax2 = None
     if args.earlier:
         before = EventAccumulator(str(args.earlier), size_guidance={"scalars": 0})
         before.Reload()
@@ -66,10 +75,13 @@ def plot(args: Args):
     if earlier:
         ax1.plot([r["step"] for r in earlier], [r["final_eval"]["success_rate"] for r in earlier], "r*", ms=12,
                  mfc="none", label="final eval of an earlier leg (resumed there)")
+    # Every resume is marked: a figure read from a resumed run says so.
     for entry in summary.get("resumed_from", []):
         if entry.get("changed"):
             change = ", ".join(f"--{k.replace('_', '-')} {new}" for k, (_, new) in entry["changed"].items())
             ax1.axvline(entry["step"], c="black", ls="--", lw=1, label=f"resumed with {change}")
+        else:
+            ax1.axvline(entry["step"], c="gray", ls=":", lw=1, label=f"resumed at {entry['step']:,}")
     widened = summary.get("spawn_widened")
     if widened:
         ax1.axvline(widened["step"], c="tab:brown", ls="--", lw=1,
@@ -82,19 +94,18 @@ def plot(args: Args):
     ax1.legend(loc="lower right" if args.earlier else "upper left")
     ax1.grid(alpha=0.3)
 
-    # Curriculum workers per stage (runs from before W workers logged envs per stage).
-    tag = "workers" if "curriculum/workers_in_stage_1" in acc.Tags()["scalars"] else "envs"
-    curves = {s: scalars(acc, f"curriculum/{tag}_in_stage_{s}") for s in range(c_max + 1)}
-    x = curves[1][0]
-    if x:
+    if ax2 is None:
+        ax1.set_xlabel("env steps")
+    else:
+        x = curves[1][0]
         total = [sum(curves[s][1][i] for s in curves) for i in range(len(x))]
         order = list(range(1, c_max + 1)) + [0]
         ax2.stackplot(x, *[[v / t for v, t in zip(curves[s][1], total)] for s in order],
                       labels=[f"stage {s}" if s else "normal" for s in order], alpha=0.8)
         ax2.legend(loc="upper left", fontsize=8, ncol=3)
-    ax2.set_ylabel(f"fraction of {tag}")
-    ax2.set_xlabel("env steps")
-    ax2.set_ylim(0, 1)
+        ax2.set_ylabel(f"fraction of {tag}")
+        ax2.set_xlabel("env steps")
+        ax2.set_ylim(0, 1)
     fig.suptitle(args.title or run_dir.name)
     fig.tight_layout()
     return fig

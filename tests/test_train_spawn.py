@@ -99,6 +99,32 @@ def test_the_learning_curve_marks_a_resume_that_widened_the_spawn(tmp_path):
     assert list(by_label["resumed with --train-cube-spawn 0.2"].get_xdata()) == [20, 20]
 
 
+def test_the_learning_curve_marks_a_plain_resume_and_has_a_curriculum_panel_only_with_aced(tmp_path):
+    """A resume with the same settings gets a line of its own at its step, and a run that logged no
+    curriculum stages (--no-aced) gets the success panel alone. Fails if plain resumes go unmarked,
+    if the line sits at another step, or if a run without ACED gets an empty curriculum panel."""
+    import json
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    for name, with_stages in (("plain", False), ("aced", True)):
+        with SummaryWriter(str(tmp_path / name)) as writer:
+            for step, value in ((10, 0.2), (20, 0.4), (30, 0.6)):
+                writer.add_scalar("eval/success_rate", value, step)
+                if with_stages:
+                    for stage in range(6):
+                        writer.add_scalar(f"curriculum/workers_in_stage_{stage}", 10 * (stage == 1), step)
+        (tmp_path / name / "summary.json").write_text(json.dumps(dict(resumed_from=[
+            dict(checkpoint="x/checkpoint.pt", step=20, buffer_restored=True)])))
+    plot_curves = script("plot_curves")
+    plain = plot_curves.plot(plot_curves.Args(str(tmp_path / "plain")))
+    by_label = {line.get_label(): line for line in plain.axes[0].get_lines()}
+    assert list(by_label["resumed at 20"].get_xdata()) == [20, 20]
+    assert len(plain.axes) == 1
+    aced = plot_curves.plot(plot_curves.Args(str(tmp_path / "aced")))
+    assert len(aced.axes) == 2 and len(aced.axes[1].collections) == 6  # one band per stage and normal
+
+
 class _SpawnRecordingEnvs:
     """The slice of a vector env EpisodeTracker talks to, recording the spawn it is set to."""
 
