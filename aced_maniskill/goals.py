@@ -91,6 +91,16 @@ def require_fresh_goals(env_id: str) -> None:
                          f"layout): drop --resample-goal")
 
 
+def require_fresh_objects(env_id: str) -> None:
+    """Fresh object poses at demo-state resets need the task to say which objects may move, and how."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    entry = REGISTERED_ENVS.get(env_id)
+    if entry is None or not (hasattr(entry.cls, "resample_objects") and hasattr(entry.cls, "contact_obs")):
+        raise UsageError(f"{env_id} cannot move a demo state's objects (no resample_objects method and contact_obs "
+                         f"leaves): drop --resample-objects")
+
+
 def obs_columns(state_dict: dict, prefix: str = "") -> dict[str, range]:
     """Columns of each leaf in the flat observation, in ManiSkill's flattening order (dict order,
     each leaf flattened to [B, -1])."""

@@ -132,6 +132,8 @@ class DemoResetMixin:
         self._pending_demo_obs = None
         self._episode_stage[env_idx] = NORMAL_STAGE
         self._episode_fresh_goal[env_idx] = False
+        self._episode_fresh_objects[env_idx] = False
+        self._pending_own_obs = None
         if self._demos is None:
             super()._initialize_episode(env_idx, options)
             return
@@ -162,10 +164,38 @@ class DemoResetMixin:
         # until a sim step. Demos without observations get the task's own observation of the state.
         if self._demos.obs is not None:
             self._pending_demo_obs = (env_ids, self._demos.obs_at(flat))
+        if self.resample_objects_prob > 0:  # before the goals, so a fresh goal keeps clear of moved objects
+            self._fresh_objects(env_ids)
         if self.resample_goal_prob > 0:
             self._fresh_goals(env_ids)
 
     resample_goal_prob = 0.0  # chance that an env reset to a demo state gets a fresh goal
+    resample_objects_prob = 0.0  # chance that it gets fresh poses for the objects at rest out of the gripper's reach
+
+    def set_resample_objects_prob(self, prob: float) -> None:
+        if prob > 0 and not hasattr(self, "resample_objects"):
+            raise ValueError(f"{self.spec.id} cannot move a demo state's objects (it has no resample_objects method)")
+        if prob > 0 and self.obs_mode != "state":
+            raise ValueError(f"fresh object poses need obs_mode='state', got {self.obs_mode!r}")
+        self.resample_objects_prob = float(prob)
+
+    def _fresh_objects(self, env_ids: torch.Tensor) -> None:
+        """With probability resample_objects_prob per env (its episode RNG), the task moves the objects of
+        the demo state that rest out of the gripper's reach to fresh poses from its own spawn."""
+        draws = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (1,))
+        fresh = torch.as_tensor(draws, device=self.device).reshape(-1) < self.resample_objects_prob
+        ids = env_ids[fresh]
+        if len(ids) == 0:
+            return
+        mask = self.scene._reset_mask.clone()
+        self.scene._reset_mask[:] = False
+        self.scene._reset_mask[ids] = True
+        moved = self.resample_objects(ids).any(1)
+        self.scene._reset_mask = mask
+        self._episode_fresh_objects[ids[moved]] = True
+        # Those rows get the task's own observation of the new state, with the demo's contact flags (reset()).
+        rows = fresh.nonzero().flatten()[moved]
+        self._pending_own_obs = rows if len(rows) else None
 
     def set_resample_goal_prob(self, prob: float) -> None:
         if prob > 0 and not hasattr(self, "resample_goal"):
@@ -238,10 +268,26 @@ class DemoResetMixin:
         obs, info = super().reset(seed=seed if start_seed is None else start_seed, options=options)
         if self._pending_demo_obs is not None:
             env_ids, demo_obs = self._pending_demo_obs
+            if self._pending_own_obs is not None:
+                demo_obs = self._own_obs_with_demo_contacts(obs, env_ids, demo_obs, self._pending_own_obs)
+                self._pending_own_obs = None
             tree.replace(obs, env_ids, common.to_tensor(demo_obs, device=self.device))
             self._last_obs = obs
             self._pending_demo_obs = None
         return obs, info
+
+    def _own_obs_with_demo_contacts(self, obs, env_ids, demo_obs, rows):
+        """The recorded observations, where objects moved (rows) replaced by the task's own observation of
+        the state, except its contact-based leaves: those are stale until a sim step, and the moved objects
+        were out of the gripper's reach, so the demo's flags still hold."""
+        if getattr(self, "_contact_columns", None) is None:
+            columns = self.obs_columns()
+            self._contact_columns = [c for name in self.contact_obs for c in columns[name]]
+        own = obs[env_ids[rows]].clone()
+        own[:, self._contact_columns] = demo_obs[rows][:, self._contact_columns].to(own.dtype)
+        demo_obs = demo_obs.clone()
+        demo_obs[rows] = own.to(demo_obs.dtype)
+        return demo_obs
 
     def get_info(self):
         info = super().get_info()
@@ -250,6 +296,7 @@ class DemoResetMixin:
         info["curriculum_stage"] = self._episode_stage.clone()
         info["start_seed"] = self._episode_start_seed.clone()
         info["fresh_goal"] = self._episode_fresh_goal.clone()
+        info["fresh_objects"] = self._episode_fresh_objects.clone()
         return info
 
     def _load_scene(self, options: dict):
@@ -259,6 +306,8 @@ class DemoResetMixin:
         self._next_start_seeds = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
         self._pending_demo_obs = None
         self._episode_fresh_goal = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        self._episode_fresh_objects = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        self._pending_own_obs = None
 
 
 def with_demo_resets(task_cls: type, *mixins: type) -> type:

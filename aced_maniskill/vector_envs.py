@@ -219,6 +219,9 @@ class CpuVectorEnv(_StageCache):
     def set_resample_goal_prob(self, prob: float) -> None:
         self.envs.call("set_resample_goal_prob", prob)
 
+    def set_resample_objects_prob(self, prob: float) -> None:
+        self.envs.call("set_resample_objects_prob", prob)
+
     def set_cube_spawn_half_size(self, half_size: float) -> None:
         self.envs.call("set_cube_spawn_half_size", half_size)
 
@@ -304,6 +307,9 @@ class GpuVectorEnv(_StageCache):
 
     def set_resample_goal_prob(self, prob: float) -> None:
         self.base.set_resample_goal_prob(prob)
+
+    def set_resample_objects_prob(self, prob: float) -> None:
+        self.base.set_resample_objects_prob(prob)
 
     def set_cube_spawn_half_size(self, half_size: float) -> None:
         self.base.set_cube_spawn_half_size(half_size)

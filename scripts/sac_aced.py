@@ -31,7 +31,8 @@ from aced_maniskill.config import (
 from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
-from aced_maniskill.goals import GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_goal_spec
+from aced_maniskill.goals import (GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_fresh_objects,
+                                  require_goal_spec)
 from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
 from aced_maniskill.runs import (
     StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
@@ -102,6 +103,9 @@ class Args:
     The same on a one-object task"""
     resample_goal: float = 0.0
     """chance that an env reset to a demo state gets a fresh goal from the task's own distribution"""
+    resample_objects: float = 0.0
+    """chance that an env reset to a demo state gets fresh poses, from the task's own spawn, for the objects
+    resting on the table out of the gripper's reach (the rest of the demo state stays)"""
     keep_curriculum_replay: bool = False
     """when every worker is on normal resets, the online transitions so far join the demos in the fixed offline
     buffer and the online buffer starts again empty (RFCL's second stage)"""
@@ -232,6 +236,12 @@ def resolve_defaults(args: Args) -> Args:
         if not args.aced:
             raise UsageError("--resample-goal changes the goals of demo-state resets: drop --no-aced")
         require_fresh_goals(args.env_id)
+    if not 0 <= args.resample_objects <= 1:
+        raise UsageError(f"--resample-objects is a probability: it must lie in [0, 1], got {args.resample_objects}")
+    if args.resample_objects:
+        if not args.aced:
+            raise UsageError("--resample-objects moves the objects of demo-state resets: drop --no-aced")
+        require_fresh_objects(args.env_id)
     if args.her_goals != "task" and not args.her_ratio:
         raise UsageError(f"--her-goals {args.her_goals} chooses HER's relabelled goals: give --her-ratio too")
     if args.her_demos and not (args.her_ratio and args.demo_replay):
@@ -542,6 +552,8 @@ def main(args: Args):
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
         if args.resample_goal:
             envs.set_resample_goal_prob(args.resample_goal)
+        if args.resample_objects:
+            envs.set_resample_objects_prob(args.resample_objects)
     tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start,
                              widen_spawn=spawn_widening(args))
 

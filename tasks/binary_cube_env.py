@@ -122,6 +122,43 @@ class BinaryCubeEnv(BaseEnv):
             placed[:, k] = candidates[rows, k, fits.float().argmax(1)]
         return placed
 
+    def _move_resting_cubes(self, env_idx: torch.Tensor, cubes: list, keep_still: list, avoid: list,
+                            spawn_half_size: float, trials: int = 100) -> torch.Tensor:
+        """Gives each of `cubes` that rests on the table, away from the gripper and not in `keep_still` (a
+        [b] mask per cube), a fresh pose from the task's spawn: xy uniform in the square, a random yaw, at
+        least `avoid`'s distances ((position [b, 3], metres) pairs) from those points, from the other cubes
+        and from the TCP (envs in the reset mask). Every env draws, moved or not, so a start stays a function
+        of its seed. Returns [b, len(cubes)]: which cubes moved."""
+        b = len(env_idx)
+        radius = self.cube_half_size * 2**0.5 + 0.005
+        tcp = self.agent.tcp.pose.p[env_idx]
+        moved = torch.zeros((b, len(cubes)), dtype=torch.bool, device=self.device)
+        for k, (cube, still) in enumerate(zip(cubes, keep_still)):
+            pose = cube.pose
+            p, q = pose.p[env_idx].clone(), pose.q[env_idx].clone()
+            resting = (p[:, 2] - self.cube_half_size).abs() < 0.005
+            # The gripper within reach of a cube is grasping it or about to: that part of the demo stays.
+            movable = resting & ~still & (torch.linalg.norm(p - tcp, dim=1) > self.gripper_clearance)
+            candidates = torch.full((b, trials, 3), self.cube_half_size, device=self.device)
+            candidates[..., :2] = self._uniform(env_idx, trials, 2, low=-spawn_half_size, high=spawn_half_size)
+            fits = torch.linalg.norm(candidates - tcp[:, None], dim=-1) > self.gripper_clearance
+            others = [c.pose.p[env_idx] for j, c in enumerate(cubes) if j != k]
+            for point, dist in [(o, 2 * radius) for o in others] + list(avoid):
+                fits &= torch.linalg.norm(candidates - point[:, None], dim=-1) > dist
+            fits[:, -1] = True
+            fresh = self._random_yaw_pose(env_idx, candidates[torch.arange(b), fits.float().argmax(1)])
+            p = torch.where(movable[:, None], fresh.p, p)
+            q = torch.where(movable[:, None], fresh.q, q)
+            cube.set_pose(Pose.create_from_pq(p, q))
+            still_vel = torch.zeros((b, 3), device=self.device)
+            cube.set_linear_velocity(torch.where(movable[:, None], still_vel, cube.linear_velocity[env_idx]))
+            cube.set_angular_velocity(torch.where(movable[:, None], still_vel, cube.angular_velocity[env_idx]))
+            moved[:, k] = movable
+        return moved
+
+    # A cube this far from the TCP (metres) is out of the gripper's reach: its fingers reach about 0.05 below it.
+    gripper_clearance = 0.07
+
     def compute_sparse_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return info["success"].to(torch.float32)
 

@@ -39,6 +39,8 @@ class PickCubeBinaryEnv(BinaryCubeEnv):
     """
 
     max_dense_reward = 4.0
+    # Contact-based observation leaves: stale until a sim step after a reset.
+    contact_obs = ("extra/is_grasped",)
     goal_spec = GoalSpec(achieved=("extra/obj_pose",), desired=("extra/goal_pos",), to_goal=("extra/obj_to_goal_pos",))
     max_goal_height = 0.3
     # Probability that the goal lies on the table rather than in the air.
@@ -95,6 +97,15 @@ class PickCubeBinaryEnv(BinaryCubeEnv):
         goal = self._sample_goal(env_idx, self.cube.pose.p[env_idx])
         self.goal_site.set_pose(Pose.create_from_pq(goal))
         return goal
+
+    def resample_objects(self, env_idx: torch.Tensor) -> torch.Tensor:
+        """A fresh pose from the task's own (training) spawn for the cube if it rests on the table out of the
+        gripper's reach and off its goal (envs in the reset mask), as far from the goal as a task start
+        keeps it. Returns [b, 1]: whether it moved."""
+        goal = self.goal_site.pose.p[env_idx]
+        placed = torch.linalg.norm(self.cube.pose.p[env_idx] - goal, dim=1) <= self.goal_thresh
+        return self._move_resting_cubes(env_idx, [self.cube], [placed], [(goal, 2 * self.goal_thresh)],
+                                        self.cube_spawn_half_size)
 
     def evaluate(self):
         obj_to_goal_dist = torch.linalg.norm(self.goal_site.pose.p - self.cube.pose.p, axis=1)

@@ -40,6 +40,8 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
     """
 
     max_dense_reward = 7.0
+    # Contact-based observation leaves: stale until a sim step after a reset.
+    contact_obs = ("extra/is_base_grasped", "extra/is_top_grasped")
     # The top goal sits one cube above the base goal: a goal relabelled from achieved positions keeps that.
     goal_spec = GoalSpec(achieved=("extra/base_pose", "extra/top_pose"), desired=("extra/base_goal_pos", "extra/top_goal_pos"),
                          to_goal=("extra/base_to_goal_pos", "extra/top_to_goal_pos"),
@@ -90,6 +92,16 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
             xyz = torch.full((len(env_idx), 3), self.cube_half_size)
             xyz[:, :2] = candidates[torch.arange(len(env_idx)), fits.float().argmax(1)]
             return self._set_goals(xyz)
+
+    def resample_objects(self, env_idx: torch.Tensor) -> torch.Tensor:
+        """Fresh poses from the task's own spawn for the cubes at rest on the table out of the gripper's
+        reach (envs in the reset mask), apart from each other and from the base goal; a base cube already
+        on its goal stays. Returns [b, 2]: which of base, top moved."""
+        radius = self.cube_half_size * 2**0.5 + 0.005
+        goal = self.base_goal.pose.p[env_idx]
+        placed = torch.linalg.norm(self.base_cube.pose.p[env_idx] - goal, dim=1) <= self.goal_thresh
+        return self._move_resting_cubes(env_idx, [self.base_cube, self.top_cube], [placed, torch.zeros_like(placed)],
+                                        [(goal, 2 * radius)], SPAWN_HALF_SIZE)
 
     def evaluate(self):
         base_to_goal_dist = torch.linalg.norm(self.base_goal.pose.p - self.base_cube.pose.p, axis=1)

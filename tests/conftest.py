@@ -123,7 +123,7 @@ def usage_error(name, *argv) -> str:
 # finish close together. A file not listed runs after these.
 FILE_SECONDS = {
     "test_sac.py": 145, "test_ppo_runs.py": 127, "test_cli.py": 83, "test_any_task_training.py": 72, "test_sweep.py": 67,
-    "test_tasks.py": 56, "test_ppo.py": 51, "test_fresh_goals.py": 50, "test_signals.py": 45, "test_kept_replay.py": 50,
+    "test_tasks.py": 56, "test_ppo.py": 51, "test_fresh_goals.py": 50, "test_fresh_objects.py": 45, "test_signals.py": 45, "test_kept_replay.py": 50,
     "test_forward_curriculum.py": 37, "test_ppo_curriculum.py": 36, "test_goals.py": 80, "test_any_task.py": 33,
     "test_demos.py": 32, "test_reset_hook.py": 28, "test_train_spawn.py": 30, "test_updates.py": 10,
     "test_vector_envs.py": 8,
