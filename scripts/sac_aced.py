@@ -230,18 +230,15 @@ def resolve_defaults(args: Args) -> Args:
         raise UsageError(f"--her-ratio must lie in [0, 1), got {args.her_ratio}")
     if args.her_ratio:
         require_goal_spec(args.env_id)
-    if not 0 <= args.resample_goal <= 1:
-        raise UsageError(f"--resample-goal is a probability: it must lie in [0, 1], got {args.resample_goal}")
-    if args.resample_goal:
-        if not args.aced:
-            raise UsageError("--resample-goal changes the goals of demo-state resets: drop --no-aced")
-        require_fresh_goals(args.env_id)
-    if not 0 <= args.resample_objects <= 1:
-        raise UsageError(f"--resample-objects is a probability: it must lie in [0, 1], got {args.resample_objects}")
-    if args.resample_objects:
-        if not args.aced:
-            raise UsageError("--resample-objects moves the objects of demo-state resets: drop --no-aced")
-        require_fresh_objects(args.env_id)
+    for flag, prob, changes, require in (("--resample-goal", args.resample_goal, "changes the goals", require_fresh_goals),
+                                         ("--resample-objects", args.resample_objects, "moves the objects",
+                                          require_fresh_objects)):
+        if not 0 <= prob <= 1:
+            raise UsageError(f"{flag} is a probability: it must lie in [0, 1], got {prob}")
+        if prob and not args.aced:
+            raise UsageError(f"{flag} {changes} of demo-state resets: drop --no-aced")
+        if prob:
+            require(args.env_id)
     if args.her_goals != "task" and not args.her_ratio:
         raise UsageError(f"--her-goals {args.her_goals} chooses HER's relabelled goals: give --her-ratio too")
     if args.her_demos and not (args.her_ratio and args.demo_replay):

@@ -30,6 +30,19 @@ def make_env(env_id, **kwargs):
     return gym.make(env_id, **kwargs)
 
 
+def curriculum_env(env_id, path, c_max, resample_goal=None, resample_objects=None, **kwargs):
+    """A task env reset once, with `path`'s demos loaded for curriculum resets and the chances of fresh
+    goals and fresh object poses set where given."""
+    env = make_env(env_id, **kwargs)
+    env.reset(seed=0)
+    env.unwrapped.load_curriculum_demos(str(path), c_max=c_max)
+    if resample_goal is not None:
+        env.unwrapped.set_resample_goal_prob(resample_goal)
+    if resample_objects is not None:
+        env.unwrapped.set_resample_objects_prob(resample_objects)
+    return env
+
+
 def leaves(tree, prefix=""):
     if isinstance(tree, dict):
         for k, v in tree.items():

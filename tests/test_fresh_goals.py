@@ -11,7 +11,7 @@ from scipy import stats
 
 from aced_maniskill.goals import GoalLayout
 from aced_maniskill.reset_hook import demo_reset_spec
-from conftest import SAC_SMOKE, make_env, train, usage_error
+from conftest import SAC_SMOKE, curriculum_env, train, usage_error
 
 C_MAX = 3
 HALF = 0.02
@@ -20,12 +20,9 @@ MANISKILL_PICK = dict(obs_mode="state", control_mode="pd_ee_delta_pos", reward_m
 
 
 def demo_env(env_id, path, prob=None):
-    env = gym.make(demo_reset_spec(env_id), **MANISKILL_PICK) if env_id == "PickCube-v1" else make_env(env_id)
-    env.reset(seed=0)
-    env.unwrapped.load_curriculum_demos(str(path), c_max=C_MAX)
-    if prob is not None:
-        env.unwrapped.set_resample_goal_prob(prob)
-    return env
+    if env_id == "PickCube-v1":
+        return curriculum_env(demo_reset_spec(env_id), path, C_MAX, resample_goal=prob, **MANISKILL_PICK)
+    return curriculum_env(env_id, path, C_MAX, resample_goal=prob)
 
 
 def goals_of(env):

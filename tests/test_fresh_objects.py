@@ -9,7 +9,7 @@ import pytest
 import torch
 from scipy import stats
 
-from conftest import GRASP_FLAG_COLUMNS, SAC_SMOKE, make_env, train, usage_error
+from conftest import GRASP_FLAG_COLUMNS, SAC_SMOKE, curriculum_env, train, usage_error
 
 C_MAX = 3
 HALF = 0.02
@@ -18,12 +18,7 @@ CLEARANCE = 0.07
 
 
 def demo_env(env_id, path, prob=None):
-    env = make_env(env_id)
-    env.reset(seed=0)
-    env.unwrapped.load_curriculum_demos(str(path), c_max=C_MAX)
-    if prob is not None:
-        env.unwrapped.set_resample_objects_prob(prob)
-    return env
+    return curriculum_env(env_id, path, C_MAX, resample_objects=prob)
 
 
 def cubes_of(env):
