@@ -118,18 +118,6 @@ def test_stack_fresh_goals_are_on_the_table_apart_from_both_cubes(stack_demos):
     env.close()
 
 
-def test_with_probability_zero_resets_are_bit_identical(pick_demos):
-    plain, zero = demo_env("PickCubeBinary-v1", pick_demos[0]), demo_env("PickCubeBinary-v1", pick_demos[0], 0.0)
-    for env in (plain, zero):
-        env.unwrapped.set_curriculum_stages(2)
-    for seed in (None, 5, None, None):  # a seeded reset, then the envs' own RNG streams
-        obs0, _ = plain.reset(seed=seed)
-        obs1, _ = zero.reset(seed=seed)
-        assert torch.equal(obs0, obs1) and torch.equal(plain.unwrapped.get_state(), zero.unwrapped.get_state())
-    plain.close()
-    zero.close()
-
-
 def test_a_fraction_of_demo_resets_gets_fresh_goals(pick_demos, monkeypatch):
     from test_tasks import reseed_torch_at_every_reset
 

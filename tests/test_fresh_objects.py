@@ -119,8 +119,12 @@ def test_moved_cubes_follow_the_tasks_spawn_and_the_seed(pick_demos):
     env.close()
 
 
-def test_with_probability_zero_resets_are_bit_identical(stack_demos):
-    plain, zero = demo_env("StackCubeBinary-v1", stack_demos[0]), demo_env("StackCubeBinary-v1", stack_demos[0], 0.0)
+@pytest.mark.parametrize("env_id,flag", [("PickCubeBinary-v1", "resample_goal"), ("StackCubeBinary-v1", "resample_goal"),
+                                          ("PickCubeBinary-v1", "resample_objects"),
+                                          ("StackCubeBinary-v1", "resample_objects")])
+def test_with_either_probability_zero_resets_are_bit_identical(env_id, flag, pick_demos, stack_demos):
+    path = {"PickCubeBinary-v1": pick_demos, "StackCubeBinary-v1": stack_demos}[env_id][0]
+    plain, zero = curriculum_env(env_id, path, C_MAX), curriculum_env(env_id, path, C_MAX, **{flag: 0.0})
     for env in (plain, zero):
         env.unwrapped.set_curriculum_stages(C_MAX)
     for seed in (None, 5, None, None):  # a seeded reset, then the envs' own RNG streams
