@@ -12,6 +12,7 @@ and the training process pushes one stage per worker with
 `vector_env.set_attr("curriculum_stages", [...])`.
 """
 
+import contextlib
 import dataclasses
 from typing import Optional, Sequence, Union
 
@@ -143,12 +144,8 @@ class DemoResetMixin:
         if len(normal_ids) == len(env_idx):
             super()._initialize_episode(env_idx, options)
         elif len(normal_ids) > 0:
-            # The task's own sampling only for its envs: ManiSkill writes to the envs in the reset mask.
-            mask = self.scene._reset_mask.clone()
-            self.scene._reset_mask[:] = False
-            self.scene._reset_mask[normal_ids] = True
-            super()._initialize_episode(normal_ids, options)
-            self.scene._reset_mask = mask
+            with self._reset_mask_of(normal_ids):  # the task's own sampling only for its envs
+                super()._initialize_episode(normal_ids, options)
         if len(env_ids) == 0:
             return
         uniforms = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (2,))
@@ -182,16 +179,12 @@ class DemoResetMixin:
     def _fresh_objects(self, env_ids: torch.Tensor) -> None:
         """With probability resample_objects_prob per env (its episode RNG), the task moves the objects of
         the demo state that rest out of the gripper's reach to fresh poses from its own spawn."""
-        draws = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (1,))
-        fresh = torch.as_tensor(draws, device=self.device).reshape(-1) < self.resample_objects_prob
+        fresh = self._coin(env_ids, self.resample_objects_prob)
         ids = env_ids[fresh]
         if len(ids) == 0:
             return
-        mask = self.scene._reset_mask.clone()
-        self.scene._reset_mask[:] = False
-        self.scene._reset_mask[ids] = True
-        moved = self.resample_objects(ids).any(1)
-        self.scene._reset_mask = mask
+        with self._reset_mask_of(ids):
+            moved = self.resample_objects(ids).any(1)
         self._episode_fresh_objects[ids[moved]] = True
         # Those rows get the task's own observation of the new state, with the demo's contact flags (reset()).
         rows = fresh.nonzero().flatten()[moved]
@@ -207,17 +200,13 @@ class DemoResetMixin:
         the seed), a new goal from the task's own distribution; the observation gets it too."""
         from aced_maniskill.goals import GoalLayout, goal_spec
 
-        draws = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (1,))
-        fresh = torch.as_tensor(draws, device=self.device).reshape(-1) < self.resample_goal_prob
+        fresh = self._coin(env_ids, self.resample_goal_prob)
         ids = env_ids[fresh]
         self._episode_fresh_goal[ids] = True
         if len(ids) == 0:
             return
-        mask = self.scene._reset_mask.clone()
-        self.scene._reset_mask[:] = False
-        self.scene._reset_mask[ids] = True
-        goals = self.resample_goal(ids)
-        self.scene._reset_mask = mask
+        with self._reset_mask_of(ids):
+            goals = self.resample_goal(ids)
         if self._pending_demo_obs is not None:  # the recorded observation, with the new goal written in
             if getattr(self, "_goal_layout", None) is None:
                 self._goal_layout = GoalLayout(goal_spec(self.spec.id), self.obs_columns(), float(self.goal_thresh))
@@ -226,6 +215,22 @@ class DemoResetMixin:
             rows = fresh.nonzero().flatten()
             demo_obs[rows] = self._goal_layout.with_goal(demo_obs[rows], goals)
             self._pending_demo_obs = (obs_ids, demo_obs)
+
+    def _coin(self, env_ids: torch.Tensor, prob: float) -> torch.Tensor:
+        """Per env, True with probability `prob`, from its episode RNG (a start stays a function of the seed)."""
+        draws = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (1,))
+        return torch.as_tensor(draws, device=self.device).reshape(-1) < prob
+
+    @contextlib.contextmanager
+    def _reset_mask_of(self, ids: torch.Tensor):
+        """ManiSkill's setters write to the envs in the scene's reset mask: only `ids` for the block."""
+        mask = self.scene._reset_mask.clone()
+        self.scene._reset_mask[:] = False
+        self.scene._reset_mask[ids] = True
+        try:
+            yield
+        finally:
+            self.scene._reset_mask = mask
 
     def _take_start_seeds(self, seed, options) -> Optional[int]:
         """Which envs of this reset start from a pushed start seed: noted per env (info["start_seed"])

@@ -130,7 +130,7 @@ class BinaryCubeEnv(BaseEnv):
         and from the TCP (envs in the reset mask). Every env draws, moved or not, so a start stays a function
         of its seed. Returns [b, len(cubes)]: which cubes moved."""
         b = len(env_idx)
-        radius = self.cube_half_size * 2**0.5 + 0.005
+        radius = self.footprint_radius
         tcp = self.agent.tcp.pose.p[env_idx]
         moved = torch.zeros((b, len(cubes)), dtype=torch.bool, device=self.device)
         for k, (cube, still) in enumerate(zip(cubes, keep_still)):
@@ -158,6 +158,12 @@ class BinaryCubeEnv(BaseEnv):
 
     # A cube this far from the TCP (metres) is out of the gripper's reach: its fingers reach about 0.05 below it.
     gripper_clearance = 0.07
+
+    @property
+    def footprint_radius(self) -> float:
+        """A cube's half diagonal plus a margin: two cubes (or a cube and a goal) at least twice this apart
+        never overlap, whatever their yaw."""
+        return self.cube_half_size * 2**0.5 + 0.005
 
     def compute_sparse_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return info["success"].to(torch.float32)

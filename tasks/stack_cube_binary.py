@@ -59,8 +59,7 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
             b = len(env_idx)
             self._initialize_table(env_idx)
 
-            # Clearance of a cube's half diagonal plus a margin, so footprints never overlap.
-            radius = self.cube_half_size * 2**0.5 + 0.005
+            radius = self.footprint_radius
             base_xy, top_xy, goal_xy = self._place_apart(env_idx, 3, radius).unbind(1)
 
             xyz = torch.full((b, 3), self.cube_half_size)
@@ -83,7 +82,7 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
         both cubes are now (envs in the reset mask): per env the first of `trials` draws that fits.
         Returns both (the desired goal of `goal_spec`)."""
         with torch.device(self.device):
-            radius = self.cube_half_size * 2**0.5 + 0.005
+            radius = self.footprint_radius
             candidates = self._uniform(env_idx, trials, 2, low=-SPAWN_HALF_SIZE, high=SPAWN_HALF_SIZE)
             fits = torch.ones(candidates.shape[:2], dtype=torch.bool)
             for cube in (self.base_cube, self.top_cube):
@@ -97,7 +96,7 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
         """Fresh poses from the task's own spawn for the cubes at rest on the table out of the gripper's
         reach (envs in the reset mask), apart from each other and from the base goal; a base cube already
         on its goal stays. Returns [b, 2]: which of base, top moved."""
-        radius = self.cube_half_size * 2**0.5 + 0.005
+        radius = self.footprint_radius
         goal = self.base_goal.pose.p[env_idx]
         placed = torch.linalg.norm(self.base_cube.pose.p[env_idx] - goal, dim=1) <= self.goal_thresh
         return self._move_resting_cubes(env_idx, [self.base_cube, self.top_cube], [placed, torch.zeros_like(placed)],
