@@ -23,6 +23,9 @@ from mani_skill.utils import common, tree
 from aced_maniskill.curriculum import NORMAL_STAGE, check_demo_lengths, check_stages, sample_demo_starts
 from aced_maniskill.demos import DemoSet, check_state_layout, demos_have_obs, load_demos
 
+# The info flags that say how an episode started (not terms of the task's evaluation).
+START_FLAGS = ("fresh_goal", "fresh_objects")
+
 
 class DemoResetMixin:
     """Put before a ManiSkill task class in the bases (see `with_demo_resets`)."""

@@ -16,6 +16,7 @@ import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
 from aced_maniskill.curriculum import NORMAL_STAGE
+from aced_maniskill.reset_hook import START_FLAGS
 
 
 @dataclass
@@ -35,11 +36,12 @@ class VecStep:
 
 
 def task_terms(info: dict, num_envs: int) -> dict:
-    """The boolean per-env terms of a step's info, success and gymnasium's `_` masks left out.
-    GPU tensors stay on the GPU: this runs on every training step, and only evaluation reads them."""
+    """The boolean per-env terms of a step's info; success, gymnasium's `_` masks and the reset hook's
+    start flags left out. GPU tensors stay on the GPU: this runs on every training step, and only
+    evaluation reads them."""
     terms = {}
     for key, value in info.items():
-        if key.startswith("_") or key == "success":
+        if key.startswith("_") or key == "success" or key in START_FLAGS:
             continue
         value = value if isinstance(value, torch.Tensor) else np.asarray(value)
         if value.dtype in (torch.bool, np.bool_) and tuple(value.shape) == (num_envs,):

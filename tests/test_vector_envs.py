@@ -35,6 +35,8 @@ def test_evaluation_reports_which_task_terms_held(backend, pick_demos):
         # This task's success is the placement itself, reached on the terminating step only.
         assert held["ever_true"]["is_obj_placed"] == held["success_rate"]
         assert held["ever_true"]["is_grasped"] == 1.0
+        # How the episodes started (the hook's start flags) is not a term of the task's evaluation.
+        assert held["ever_true"].keys() == {"is_grasped", "is_obj_placed"}
         envs.disable_curriculum()
         idle = evaluate(envs, open_and_still, 4, seed=10)
         assert idle["success_rate"] == 0 and idle["failed_seeds"] == [10, 11, 12, 13]
