@@ -138,18 +138,40 @@ class ReplayBuffer:
         return dict(data={k: v[:keep].clone() for k, v in self.data.items()},
                     pos=self.pos, size=self.size, capacity=self.capacity, episodes=episodes)
 
+    @staticmethod
+    def resize_refusal(state: dict, capacity: int) -> Optional[str]:
+        """Why the saved buffer `state` cannot be loaded into one of `capacity` as it is (None if it can):
+        a resized buffer keeps every saved transition in its order, so the ring must not have wrapped,
+        nor its episode ids (kept mod capacity) outgrown either capacity."""
+        if capacity == state["capacity"]:
+            return None
+        if state["size"] >= state["capacity"]:
+            return f"the saved buffer is full ({state['size']} transitions): its oldest are overwritten in place"
+        if state["size"] > capacity:
+            return f"the saved buffer holds {state['size']} transitions, more than {capacity}"
+        episodes = state.get("episodes")
+        if episodes is not None and episodes["next_episode"] > min(capacity, state["capacity"]):
+            return f"the saved buffer's {episodes['next_episode']} episode ids do not fit a capacity of {capacity}"
+        return None
+
     def load_state_dict(self, state: dict) -> None:
-        if state["capacity"] != self.capacity:
-            raise ValueError(f"saved replay buffer has capacity {state['capacity']}, this one {self.capacity}")
+        """A saved buffer, into this one of the same capacity or, where `resize_refusal` allows, another."""
+        why = self.resize_refusal(state, self.capacity)
+        if why is not None:
+            raise ValueError(f"a saved replay buffer of capacity {state['capacity']} does not load into one of "
+                             f"{self.capacity}: {why}")
         for key, value in state["data"].items():
             self.data[key][: len(value)] = value.to(self.device)
-        self.pos, self.size = state["pos"], state["size"]
+        self.size = state["size"]
+        self.pos = state["pos"] if state["capacity"] == self.capacity else self.size % self.capacity
         episodes = state.get("episodes")
         if episodes is not None:
             self.stride, self.next_episode = episodes["stride"], episodes["next_episode"]
             self.episode[: len(episodes["episode"])] = episodes["episode"].to(self.device)
             self.step[: len(episodes["step"])] = episodes["step"].to(self.device)
-            self.episode_length.copy_(episodes["episode_length"].to(self.device))
+            lengths = episodes["episode_length"][: self.capacity]  # ids beyond next_episode are unused
+            self.episode_length.zero_()
+            self.episode_length[: len(lengths)] = lengths.to(self.device)
             self.env_episode = episodes["env_episode"].to(self.device)
             self.env_step = episodes["env_step"].to(self.device)
 

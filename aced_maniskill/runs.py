@@ -15,13 +15,15 @@ import torch
 
 from aced_maniskill.curriculum import NORMAL_STAGE
 from aced_maniskill.errors import UsageError, flag
+from aced_maniskill.replay import ReplayBuffer
 
 # Training settings a resume may change, recorded in its entry of the summary's resumed_from: the
-# training envs' cube spawn (widened once a policy has learnt the task's own starts), and the forward
+# training envs' cube spawn (widened once a policy has learnt the task's own starts), the replay's
+# capacity (a run taken past it would drop its oldest transitions, the curriculum's), and the forward
 # curriculum and the kept replay switched on. Until those act (a worker, or every worker, on normal
 # resets) a run trains as one without them, so a resume that switches them on (or, before they act,
 # off) branches a screening cell from another cell's shared prefix instead of training that prefix twice.
-RESUME_CHANGEABLE_FIELDS = {"train_cube_spawn", "forward_curriculum", "forward_start", "start_pool_size",
+RESUME_CHANGEABLE_FIELDS = {"train_cube_spawn", "buffer_size", "forward_curriculum", "forward_start", "start_pool_size",
                             "start_pool_seed", "keep_curriculum_replay"}
 SWITCHED_ON_BY_RESUME = ("forward_curriculum", "keep_curriculum_replay")
 # Settings a resumed run may change (where given; else the checkpoint's); every other one is the
@@ -138,6 +140,7 @@ def settings_from_checkpoint(cli, keys: tuple):
         why = "a resumed run keeps its settings; drop {flag} or start a new run"
         check_against_checkpoint(cli, ckpt["args"], RESUMABLE_FIELDS, why)
         check_switched_on(ckpt, cli)
+        check_buffer_resize(ckpt, cli)
         return cli, ckpt
     if cli.evaluate:
         if not cli.checkpoint:
@@ -206,6 +209,17 @@ def check_switched_on(ckpt: dict, args) -> None:
         raise UsageError(f"--keep-curriculum-replay keeps the replay of the step every worker left the curriculum, "
                          f"and this checkpoint (step {ckpt.get('global_step')}) is past it: resume from an earlier "
                          "checkpoint, or drop the flag")
+
+
+def check_buffer_resize(ckpt: dict, args) -> None:
+    """A resume's --buffer-size holds every transition of the checkpoint's saved replay, in order."""
+    saved, capacity = ckpt.get("buffer"), getattr(args, "buffer_size", None)
+    if saved is None or capacity is None:
+        return
+    why = ReplayBuffer.resize_refusal(saved, capacity)
+    if why is not None:
+        raise UsageError(f"--buffer-size {capacity} differs from the checkpoint's {saved['capacity']}, and {why}: "
+                         "drop the flag")
 
 
 def changed_on_resume(ckpt_args: dict, args) -> dict:

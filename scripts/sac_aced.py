@@ -131,7 +131,8 @@ class Args:
     num_envs: Optional[int] = None
     """parallel envs (default: 2 on cpu, 256 on gpu)"""
     buffer_size: int = 1_000_000
-    """online replay capacity (transitions)"""
+    """online replay capacity (transitions); a resume may change it where the saved replay fits, e.g. to
+    take a run past its capacity without dropping the curriculum's transitions"""
     batch_size: int = 256
     """transitions per gradient update"""
     learning_starts: int = 2000
@@ -571,6 +572,10 @@ def main(args: Args):
         obs = tracker.reset(seed=None).to(device)
         print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}, "
               f"replay {len(rb)} transitions{describe_changes(changed)}", flush=True)
+        if ckpt.get("buffer") is None:
+            # Measured on StackCube: a policy trained on an emptied replay forgets its curriculum's late stages.
+            print("the checkpoint holds no online replay (saved without --save-buffer): training goes on from an "
+                  "empty buffer", flush=True)
     else:
         obs = tracker.reset(seed=args.seed).to(device)
     start_time = time.time()

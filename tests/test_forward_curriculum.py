@@ -234,8 +234,9 @@ def test_demo_free_forward_curriculum_trains_reads_no_demos_and_resumes(tmp_path
     ckpt["forward"]["history"] = np.random.default_rng(0).integers(0, 2, ckpt["forward"]["history"].shape, dtype=np.int8)
     torch.save(ckpt, tmp_path / "fwd" / "checkpoint.pt")
     first = ckpt["forward"]
-    train("sac_aced", *common, "--total-timesteps", 512, "--run-name", "again",
-          "--resume", tmp_path / "fwd" / "checkpoint.pt")  # nothing left to train
+    log = train("sac_aced", *common, "--total-timesteps", 512, "--run-name", "again",
+                "--resume", tmp_path / "fwd" / "checkpoint.pt")  # nothing left to train
+    assert "the checkpoint holds no online replay (saved without --save-buffer)" in log  # the run saved none
     again = torch.load(tmp_path / "again" / "checkpoint.pt", weights_only=False)["forward"]
     # The resumed run restored the curriculum, then drew a fresh start seed for each of its 2 envs.
     restored = ForwardCurriculum(range(50), seed=0)

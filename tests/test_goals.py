@@ -305,3 +305,39 @@ def test_the_trainer_relabels_with_the_goals_asked_for(her_goals, tmp_path, monk
     goal = relabellers[0].layout.goal_from_achieved(torch.tensor([[0.1, 0.2, 0.02, 0.3, 0.4, 0.02]]))
     top = [0.1, 0.2, 0.06] if her_goals == "task" else [0.3, 0.4, 0.02]
     assert goal[0, 3:].tolist() == pytest.approx(top)
+
+
+def test_a_resized_buffer_keeps_every_transition_and_episode_in_order():
+    """A resume may change --buffer-size: the saved transitions, their episode records and HER's
+    future goals carry over unchanged, and the grown buffer's new room is filled before anything is
+    overwritten; a saved buffer that does not fit is refused, not truncated."""
+    buf = ReplayBuffer(60, 3, 2)
+    fill(buf, [[4, 3, 5], [2, 6]], 20)  # 40 transitions; both envs mid-episode at the end
+    state = buf.state_dict()
+    idx = torch.arange(40).repeat(50)
+    for capacity in (200, 40):
+        other = ReplayBuffer(capacity, 3, 2)
+        other.load_state_dict(state)
+        assert len(other) == 40
+        for key in buf.data:
+            assert torch.equal(other.data[key][:40], buf.data[key][:40]), key
+        gen_a, gen_b = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+        assert torch.equal(other.future_indices(idx, gen_b), buf.future_indices(idx, gen_a))
+    grown = ReplayBuffer(200, 3, 2)
+    grown.load_state_dict(state)
+    grown.end_episodes()
+    fill(grown, [[5], [5]], 80)  # 160 more: 200 in all, the saved 40 still first
+    assert len(grown) == 200 and torch.equal(grown.data["obs"][:40], buf.data["obs"][:40])
+    new = torch.arange(40, 200).repeat(20)
+    assert (grown.future_indices(new) >= 40).all()  # the new episodes never reach into the saved ones
+
+    wrapped = ReplayBuffer(50, 3, 2)
+    fill(wrapped, [[4, 3, 5], [2, 6]], 40)  # 80 transitions through 50 slots
+    with pytest.raises(ValueError, match="full"):
+        ReplayBuffer(100, 3, 2).load_state_dict(wrapped.state_dict())
+    with pytest.raises(ValueError, match="more than 30"):
+        ReplayBuffer(30, 3, 2).load_state_dict(state)
+    one_step = ReplayBuffer(60, 3, 2)
+    fill(one_step, [[1], [1]], 20)  # 40 one-step episodes: ids up to 42
+    with pytest.raises(ValueError, match="episode ids"):
+        ReplayBuffer(40, 3, 2).load_state_dict(one_step.state_dict())

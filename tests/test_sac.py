@@ -177,6 +177,26 @@ def test_resume_continues_at_the_same_step_stages_and_buffer(sac_pick_run, pick_
     assert summary["total_env_steps"] == 768 and summary["final_eval"]["num_episodes"] == first_summary["final_eval"]["num_episodes"]
 
 
+def test_a_resume_may_resize_the_replay_where_the_saved_one_fits(sac_pick_run, tmp_path):
+    """--buffer-size on a resume: a capacity that holds the saved replay loads it in order and the ring
+    goes on from its end (recorded as a changed setting); one that does not is refused before training."""
+    first_dir, _ = sac_pick_run
+    ckpt = first_dir / "checkpoint.pt"
+    message = usage_error("sac_aced", "--resume", ckpt, "--buffer-size", 100, "--runs-dir", tmp_path, "--run-name", "small")
+    assert "--buffer-size 100 differs from the checkpoint's 1000000, and the saved buffer holds 512 transitions, more than 100" in message
+    assert not (tmp_path / "small").exists()
+    log = train("sac_aced", "--resume", ckpt, "--buffer-size", 640, "--total-timesteps", 768, "--runs-dir", tmp_path,
+                "--run-name", "resized")
+    assert "replay 512 transitions with --buffer-size 640 (was 1000000)" in log and "empty buffer" not in log
+    first, second = (torch.load(p, weights_only=False) for p in (ckpt, tmp_path / "resized" / "checkpoint.pt"))
+    buffer = second["buffer"]
+    # 256 more transitions into 640 slots: 128 fill it, 128 overwrite the oldest saved ones.
+    assert (buffer["capacity"], buffer["size"], buffer["pos"]) == (640, 640, 128)
+    assert torch.equal(buffer["data"]["obs"][128:512], first["buffer"]["data"]["obs"][128:512])
+    summary = json.loads((tmp_path / "resized" / "summary.json").read_text())
+    assert summary["resumed_from"][0]["changed"] == {"buffer_size": [1_000_000, 640]}
+
+
 def test_learner_state_round_trip_continues_identically():
     """Networks, targets, normaliser, temperature, optimisers and the update count all survive a
     checkpoint: a learner rebuilt from one makes exactly the updates the original makes."""
