@@ -578,6 +578,10 @@ def main(args: Args):
                   "empty buffer", flush=True)
     else:
         obs = tracker.reset(seed=args.seed).to(device)
+    if args.total_timesteps > args.buffer_size:
+        print(f"note: --total-timesteps {args.total_timesteps} exceeds --buffer-size {args.buffer_size}: from step "
+              f"{args.buffer_size} on, the replay drops its oldest transitions (the curriculum's early stages); "
+              f"--buffer-size {args.total_timesteps} keeps them all", flush=True)
     start_time = time.time()
 
     def elapsed():

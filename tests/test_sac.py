@@ -180,14 +180,18 @@ def test_resume_continues_at_the_same_step_stages_and_buffer(sac_pick_run, pick_
 def test_a_resume_may_resize_the_replay_where_the_saved_one_fits(sac_pick_run, tmp_path):
     """--buffer-size on a resume: a capacity that holds the saved replay loads it in order and the ring
     goes on from its end (recorded as a changed setting); one that does not is refused before training."""
-    first_dir, _ = sac_pick_run
+    first_dir, first_log = sac_pick_run
     ckpt = first_dir / "checkpoint.pt"
+    assert "exceeds --buffer-size" not in first_log  # 512 env steps into 1M slots
     message = usage_error("sac_aced", "--resume", ckpt, "--buffer-size", 100, "--runs-dir", tmp_path, "--run-name", "small")
     assert "--buffer-size 100 differs from the checkpoint's 1000000, and the saved buffer holds 512 transitions, more than 100" in message
     assert not (tmp_path / "small").exists()
     log = train("sac_aced", "--resume", ckpt, "--buffer-size", 640, "--total-timesteps", 768, "--runs-dir", tmp_path,
                 "--run-name", "resized")
     assert "replay 512 transitions with --buffer-size 640 (was 1000000)" in log and "empty buffer" not in log
+    # 768 env steps into 640 slots: the run says that its oldest transitions go, and how to keep them.
+    assert ("note: --total-timesteps 768 exceeds --buffer-size 640: from step 640 on, the replay drops its oldest "
+            "transitions (the curriculum's early stages); --buffer-size 768 keeps them all") in log
     first, second = (torch.load(p, weights_only=False) for p in (ckpt, tmp_path / "resized" / "checkpoint.pt"))
     buffer = second["buffer"]
     # 256 more transitions into 640 slots: 128 fill it, 128 overwrite the oldest saved ones.
