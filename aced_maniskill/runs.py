@@ -30,7 +30,7 @@ SWITCHED_ON_BY_RESUME = ("forward_curriculum", "keep_curriculum_replay")
 # checkpoint's.
 RESUMABLE_FIELDS = RESUME_CHANGEABLE_FIELDS | {
     "total_timesteps", "run_name", "runs_dir", "resume", "eval_every", "eval_episodes", "final_eval_episodes",
-    "eval_stages", "save_every", "stop_on_convergence", "capture_video", "save_buffer", "debug",
+    "eval_stages", "eval_fresh_objects", "save_every", "stop_on_convergence", "capture_video", "save_buffer", "debug",
     # The warm start is in the checkpoint: BC settings no longer matter.
     "bc_epochs", "bc_lr", "bc_batch_size", "bc_heldout", "bc_patience", "bc",
 }

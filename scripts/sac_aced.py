@@ -183,6 +183,10 @@ class Args:
     """episodes of the final evaluation"""
     eval_stages: bool = False
     """also evaluate from each curriculum stage's demo states (final-eval-episodes each), at the end and with --evaluate"""
+    eval_fresh_objects: bool = False
+    """with --eval-stages: evaluate each stage again with the demo state's objects at rest out of the gripper's
+    reach moved to fresh poses at every reset (as --resample-objects 1 trains): does the policy solve the stages
+    beyond the demos' own object poses"""
     eval_seed: int = 1_000_000
     """seed of the first final-evaluation episode (in-training evaluations from eval-seed + 100000)"""
     capture_video: bool = False
@@ -240,6 +244,10 @@ def resolve_defaults(args: Args) -> Args:
             raise UsageError(f"{flag} {changes} of demo-state resets: drop --no-aced")
         if prob:
             require(args.env_id)
+    if args.eval_fresh_objects:
+        if not args.eval_stages:
+            raise UsageError("--eval-fresh-objects evaluates the curriculum stages with moved objects: give --eval-stages too")
+        require_fresh_objects(args.env_id)
     if args.her_goals != "task" and not args.her_ratio:
         raise UsageError(f"--her-goals {args.her_goals} chooses HER's relabelled goals: give --her-ratio too")
     if args.her_demos and not (args.her_ratio and args.demo_replay):
@@ -495,10 +503,11 @@ def main(args: Args):
         normalizer.fit(demos.obs)
     policy = learner.policy
 
-    def eval_from_stages() -> dict:
+    def eval_from_stages(fresh_objects: bool = False) -> dict:
         results = evaluate_from_stages(eval_envs, policy, str(demo_path), args.num_demos, args.c_max,
-                                       args.final_eval_episodes, args.eval_seed)
-        print("success from curriculum stages: " + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()))
+                                       args.final_eval_episodes, args.eval_seed, fresh_objects)
+        print(f"success from curriculum stages{', objects moved' if fresh_objects else ''}: "
+              + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()), flush=True)
         return results
 
     if args.evaluate:
@@ -508,6 +517,8 @@ def main(args: Args):
             result = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
             if args.eval_stages:
                 result["from_stages"] = eval_from_stages()
+            if args.eval_fresh_objects:
+                result["from_stages_fresh_objects"] = eval_from_stages(fresh_objects=True)
         print(json.dumps(result, indent=2))
         write_json(run_dir / "eval.json", dict(result, checkpoint=args.checkpoint, global_step=eval_ckpt["global_step"]))
         eval_envs.close()
@@ -672,6 +683,8 @@ def main(args: Args):
             with torch.no_grad():
                 final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
                 from_stages = eval_from_stages() if args.eval_stages else None
+                if args.eval_fresh_objects:
+                    summary["final_eval_from_stages_fresh_objects"] = eval_from_stages(fresh_objects=True)
             writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
             summary["num_updates"] = learner.num_updates
             end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts, final, from_stages)

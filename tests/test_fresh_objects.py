@@ -148,14 +148,20 @@ def test_a_fraction_of_demo_resets_moves_objects_and_normal_resets_none(pick_dem
 def test_a_training_run_with_fresh_objects_and_goals(stack_demos, tmp_path):
     train("sac_aced", "--env-id", "StackCubeBinary-v1", "--demo-path", stack_demos[0], "--runs-dir", tmp_path,
           "--run-name", "fresh", *SAC_SMOKE, "--steps-per-iteration", 128, "--learning-starts", 128,
-          "--total-timesteps", 256, "--eval-every", 2, "--resample-objects", 0.5, "--resample-goal", 0.5)
-    assert json.loads((tmp_path / "fresh" / "summary.json").read_text())["args"]["resample_objects"] == 0.5
+          "--total-timesteps", 256, "--eval-every", 2, "--resample-objects", 0.5, "--resample-goal", 0.5,
+          "--eval-stages", "--eval-fresh-objects")
+    summary = json.loads((tmp_path / "fresh" / "summary.json").read_text())
+    assert summary["args"]["resample_objects"] == 0.5
+    # The final evaluation from the stages, as they are and with the objects moved, one record per stage each.
+    assert sorted(summary["final_eval_from_stages"]) == sorted(summary["final_eval_from_stages_fresh_objects"]) == ["1", "2", "3"]
 
 
 @pytest.mark.parametrize("args,message", [
     (["--resample-objects", -0.1], "--resample-objects is a probability: it must lie in [0, 1], got -0.1"),
     (["--resample-objects", 0.5, "--no-aced"], "--resample-objects moves the objects of demo-state resets"),
     (["--resample-objects", 0.5, "--env-id", "PushCube-v1"], "PushCube-v1 cannot move a demo state's objects"),
+    (["--eval-fresh-objects"], "--eval-fresh-objects evaluates the curriculum stages with moved objects: give --eval-stages too"),
+    (["--eval-stages", "--eval-fresh-objects", "--env-id", "PushCube-v1"], "PushCube-v1 cannot move a demo state's objects"),
 ])
 def test_bad_fresh_object_settings_are_refused(args, message, tmp_path):
     assert message in usage_error("sac_aced", *args, "--runs-dir", tmp_path)

@@ -52,6 +52,24 @@ def test_evaluate_from_stages_starts_each_stage_in_its_section(pick_demos):
     torch.testing.assert_close(after, plain)  # the envs went back to the task's own resets
 
 
+def test_evaluate_from_stages_with_fresh_objects_moves_the_resting_cube_and_then_stops(pick_demos):
+    """Replaying a demo solves every stage from its own states; with the cube moved at each reset it
+    still solves stage 1 (the demo's last section: the cube already in the gripper stays) and fails
+    stage 5 (its first section: the cube at rest out of reach goes away from where the demo grasps).
+    Afterwards the stages reset as recorded."""
+    path = pick_demos[0]
+    replay = DemoReplay(*load_demos(path).bc_pairs())
+    envs = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=env_kwargs("pd_ee_delta_pos"), autoreset=False)
+    try:
+        moved = evaluate_from_stages(envs, replay, str(path), None, 5, num_episodes=6, seed=0, fresh_objects=True)
+        replay.cursor = None
+        after = evaluate_from_stages(envs, replay, str(path), None, 5, num_episodes=6, seed=0)
+    finally:
+        envs.close()
+    assert moved[1]["success_rate"] == 1.0 and moved[5]["success_rate"] <= 0.5, moved
+    assert all(r["success_rate"] == 1.0 for r in after.values()), after
+
+
 def test_stack_smoke_run_resumes(stack_demos, tmp_path):
     common = ["--env-id", "StackCubeBinary-v1", "--demo-path", stack_demos[0], "--runs-dir", tmp_path, *SMOKE,
               *PPO_CURRICULUM]
