@@ -391,15 +391,17 @@ def evaluate_from_stages(envs, policy, demo_path: str, num_demos: Optional[int],
     Shows whether a policy still solves what the curriculum taught it. With `fresh_objects`, every reset
     moves the demo state's objects at rest out of the gripper's reach to fresh poses (the task's
     resample_objects): whether it solves each stage beyond the demos' own object poses. The envs end
-    with plain resets."""
+    with plain resets, also when an evaluation raises (a caller may go on using them)."""
     envs.load_curriculum_demos(demo_path, num_demos, c_max)
-    if fresh_objects:
-        envs.set_resample_objects_prob(1.0)
     results = {}
-    for stage in range(1, c_max + 1):
-        envs.set_stages(np.full(envs.num_envs, stage))
-        results[stage] = evaluate(envs, policy, num_episodes, seed)
-    if fresh_objects:
-        envs.set_resample_objects_prob(0.0)
-    envs.disable_curriculum()
+    try:
+        if fresh_objects:
+            envs.set_resample_objects_prob(1.0)
+        for stage in range(1, c_max + 1):
+            envs.set_stages(np.full(envs.num_envs, stage))
+            results[stage] = evaluate(envs, policy, num_episodes, seed)
+    finally:
+        if fresh_objects:
+            envs.set_resample_objects_prob(0.0)
+        envs.disable_curriculum()
     return results

@@ -70,6 +70,33 @@ def test_evaluate_from_stages_with_fresh_objects_moves_the_resting_cube_and_then
     assert all(r["success_rate"] == 1.0 for r in after.values()), after
 
 
+def test_evaluate_from_stages_leaves_plain_resets_when_the_policy_raises(pick_demos):
+    """An evaluation that raises mid-stage (with the objects being moved) still hands the envs back
+    with the task's own resets and the stages as recorded."""
+    path = pick_demos[0]
+    replay = DemoReplay(*load_demos(path).bc_pairs())
+    calls = []
+
+    def failing(obs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("policy failed")
+        return replay(obs)
+
+    envs = CpuVectorEnv("PickCubeBinary-v1", 2, seed=0, kwargs=env_kwargs("pd_ee_delta_pos"), autoreset=False)
+    try:
+        plain = envs.reset(seed=[7, 8])
+        with pytest.raises(RuntimeError, match="policy failed"):
+            evaluate_from_stages(envs, failing, str(path), None, 5, num_episodes=6, seed=0, fresh_objects=True)
+        after = envs.reset(seed=[7, 8])
+        replay.cursor = None
+        stages = evaluate_from_stages(envs, replay, str(path), None, 5, num_episodes=6, seed=0)
+    finally:
+        envs.close()
+    torch.testing.assert_close(after, plain)  # the curriculum was switched off
+    assert all(r["success_rate"] == 1.0 for r in stages.values()), stages  # and the objects stay put
+
+
 def test_stack_smoke_run_resumes(stack_demos, tmp_path):
     common = ["--env-id", "StackCubeBinary-v1", "--demo-path", stack_demos[0], "--runs-dir", tmp_path, *SMOKE,
               *PPO_CURRICULUM]
