@@ -329,12 +329,16 @@ def main(args: Args):
     def eval_from_stages() -> dict:
         results = evaluate_from_stages(eval_envs, policy, str(demo_path), args.num_demos, args.c_max,
                                        args.final_eval_episodes, args.eval_seed)
-        print("success from curriculum stages: " + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()))
+        print("success from curriculum stages: " + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()),
+              flush=True)
         return results
 
     if args.evaluate:
         agent.load_state_dict(eval_ckpt["agent"])
         result = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+        # Printed now: the stages after it take several times as long.
+        print(f"success from the task's own initial states: {result['success_rate']:.0%} "
+              f"(n = {result['num_episodes']})", flush=True)
         if args.eval_stages:
             result["from_stages"] = eval_from_stages()
         print(json.dumps(result, indent=2))

@@ -515,6 +515,9 @@ def main(args: Args):
         normalizer.load_state_dict(eval_ckpt["normalizer"])
         with torch.no_grad():
             result = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+            # Printed now: the stages after it take several times as long.
+            print(f"success from the task's own initial states: {result['success_rate']:.0%} "
+                  f"(n = {result['num_episodes']})", flush=True)
             if args.eval_stages:
                 result["from_stages"] = eval_from_stages()
             if args.eval_fresh_objects:

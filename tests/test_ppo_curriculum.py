@@ -31,9 +31,12 @@ def test_evaluate_checkpoint_reproduces_the_runs_final_evaluation(moved_on_run, 
     """--evaluate rebuilds the checkpoint's policy (C_max and demos from the checkpoint too): on the same
     seeds it reproduces the run's own final evaluations, in which the trained policy succeeds from
     stage 1 (an untrained one, as a failed load would give, barely moves the arm)."""
-    train("ppo_aced", "--runs-dir", tmp_path, "--run-name", "ev", "--num-eval-envs", 1, "--final-eval-episodes", 2,
-          "--evaluate", "--checkpoint", moved_on_run / "checkpoint.pt", "--eval-stages")
+    log = train("ppo_aced", "--runs-dir", tmp_path, "--run-name", "ev", "--num-eval-envs", 1,
+                "--final-eval-episodes", 2, "--evaluate", "--checkpoint", moved_on_run / "checkpoint.pt", "--eval-stages")
     result = json.loads((tmp_path / "ev" / "eval.json").read_text())
+    # The task's own figure is printed before the (longer) stage evaluations start, and is the saved one.
+    own = f"success from the task's own initial states: {result['success_rate']:.0%} (n = 2)"
+    assert own in log and log.index(own) < log.index("success from curriculum stages")
     summary = json.loads((moved_on_run / "summary.json").read_text())
     final, from_stages = summary["final_eval"], summary["final_eval_from_stages"]
     assert from_stages["1"]["success_rate"] > 0

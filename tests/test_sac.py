@@ -139,6 +139,8 @@ def test_smoke_runs_of_each_algorithm_and_task(algo, which, pick_demos, stack_de
                     "--runs-dir", tmp_path, "--run-name", "ev", "--final-eval-episodes", 1, "--num-eval-envs", 1)
         result = json.loads((tmp_path / "ev" / "eval.json").read_text())
         assert result["global_step"] == 256 and result["num_episodes"] == 1
+        own = f"success from the task's own initial states: {result['success_rate']:.0%} (n = 1)"
+        assert own in log and log.index(own) < log.index("success from curriculum stages")
         assert sorted(result["from_stages"]) == ["1", "2", "3"] and "generating the default demos" not in log
 
 
