@@ -132,23 +132,49 @@ class DemoResetMixin:
         # Lets a gymnasium vector env push one stage per worker: set_attr("curriculum_stages", [...]).
         self.set_curriculum_stages(stages)
 
+    def _task_initialize(self, env_idx: torch.Tensor, options: dict) -> None:
+        """The task's own `_initialize_episode` for `env_idx`, each env's start a function of its episode
+        seed alone. On the GPU sim ManiSkill seeds torch once per reset, from the first env's seed, so a task
+        that draws with torch.rand would give env k a start that depends on the batch it was reset with (and
+        partial resets would not be seeded at all): such a task is initialised one env at a time, torch
+        seeded from that env's episode seed, as a one-env reset with that seed would be."""
+        # A task whose class sets draws_per_env draws from each env's own episode RNG (ManiSkill's batched
+        # RNG) already: our binary tasks. ManiSkill's own tasks draw with torch.rand.
+        if self.num_envs == 1 or getattr(self, "draws_per_env", False):
+            super()._initialize_episode(env_idx, options)
+            return
+        seeds = self._episode_seed
+        episode_rng = self._episode_rng
+        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+            try:
+                for e in env_idx.tolist():
+                    torch.manual_seed(int(seeds[e]))
+                    self._episode_rng = self._batched_episode_rng[e]  # TableSceneBuilder's robot noise, unbatched
+                    with self._reset_mask_of(torch.tensor([e], device=self.device)):
+                        super()._initialize_episode(torch.tensor([e], device=self.device), options)
+            finally:
+                self._episode_rng = episode_rng
+
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        # ManiSkill passes options["env_idx"] as given: a list, an array or a CPU tensor.
+        env_idx = torch.as_tensor(common.to_numpy(env_idx) if not isinstance(env_idx, torch.Tensor) else env_idx,
+                                  device=self.device).long().reshape(-1)
         self._pending_demo_obs = None
         self._episode_stage[env_idx] = NORMAL_STAGE
         self._episode_fresh_goal[env_idx] = False
         self._episode_fresh_objects[env_idx] = False
         self._pending_own_obs = None
         if self._demos is None:
-            super()._initialize_episode(env_idx, options)
+            self._task_initialize(env_idx, options)
             return
         stages = self._stages[env_idx]
         from_demo = stages != NORMAL_STAGE
         normal_ids, env_ids, stages = env_idx[~from_demo], env_idx[from_demo], stages[from_demo]
         if len(normal_ids) == len(env_idx):
-            super()._initialize_episode(env_idx, options)
+            self._task_initialize(env_idx, options)
         elif len(normal_ids) > 0:
             with self._reset_mask_of(normal_ids):  # the task's own sampling only for its envs
-                super()._initialize_episode(normal_ids, options)
+                self._task_initialize(normal_ids, options)
         if len(env_ids) == 0:
             return
         uniforms = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (2,))
@@ -157,6 +183,10 @@ class DemoResetMixin:
         flat = self._demos.flat_index(demo_ids, indices)
         # The task's own state API: tasks that keep extra state (goals, targets) restore it there.
         self.set_state_dict(self._demos.states_at(flat), env_ids)
+        if hasattr(self, "_contacts_stale"):
+            # Contact forces still describe the previous episode until a sim step: the task masks its grasp
+            # flags after its own resets, and a demo state without recorded observations is masked the same.
+            self._contacts_stale[env_ids] = True
         self._episode_stage[env_ids] = stages
         # What the last reset drew, for logging and tests.
         self.last_demo_starts = (env_ids, demo_ids, indices)
@@ -235,10 +265,11 @@ class DemoResetMixin:
         finally:
             self.scene._reset_mask = mask
 
-    def _take_start_seeds(self, seed, options) -> Optional[int]:
+    def _take_start_seeds(self, seed, options) -> None:
         """Which envs of this reset start from a pushed start seed: noted per env (info["start_seed"])
-        and cleared. Returns the seed for a single-env (CPU) reset, which ManiSkill then seeds as a
-        plain reset(seed=s) would; on the GPU sim `_set_episode_rng` seeds each env's episode RNG."""
+        and cleared; `_set_episode_rng` then seeds those envs' episode RNGs with them. The main RNG is left
+        alone (a plain reset(seed=s) would reseed it), so the env's later starts do not depend on the pool
+        seeds it was given."""
         if not hasattr(self, "_next_start_seeds"):  # the first reset builds the scene
             return None
         env_idx = (options or {}).get("env_idx")
@@ -256,8 +287,6 @@ class DemoResetMixin:
         ids, seeds = env_idx[use], pending[use]
         self._episode_start_seed[ids] = seeds
         self._next_start_seeds[ids] = -1
-        if self.num_envs == 1:
-            return int(seeds[0])
         self._pool_starts = (ids, seeds)
         return None
 
@@ -269,11 +298,12 @@ class DemoResetMixin:
             ids, seeds = (common.to_numpy(x) for x in self._pool_starts)
             self._episode_seed[ids] = seeds
             self._batched_episode_rng[ids] = BatchedRNG.from_seeds(seeds.tolist(), backend=self._batched_rng_backend).rngs
+            self._episode_rng = self._batched_episode_rng[0]
             self._pool_starts = None
 
     def reset(self, seed=None, options=None):
-        start_seed = self._take_start_seeds(seed, options)
-        obs, info = super().reset(seed=seed if start_seed is None else start_seed, options=options)
+        self._take_start_seeds(seed, options)
+        obs, info = super().reset(seed=seed, options=options)
         if self._pending_demo_obs is not None:
             env_ids, demo_obs = self._pending_demo_obs
             if self._pending_own_obs is not None:
@@ -356,4 +386,6 @@ class _Builder:
         self.cls, self.default_kwargs = cls, default_kwargs
 
     def __call__(self, **kwargs):
-        return self.cls(**{**self.default_kwargs, **kwargs})
+        # Every reset draws each env's episode seed from its own main RNG (ManiSkill's enhanced determinism):
+        # the hook's per-env starts (curriculum, pool seeds, evaluation seeds) need one per env and episode.
+        return self.cls(**{"enhanced_determinism": True, **self.default_kwargs, **kwargs})

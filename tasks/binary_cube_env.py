@@ -25,6 +25,9 @@ class BinaryCubeEnv(BaseEnv):
     SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "sensor_data", "rgb", "rgbd", "depth")
     # Largest value compute_dense_reward returns (on success); normalised dense divides by it.
     max_dense_reward = 1.0
+    # Every start is drawn from each env's own episode RNG (`_uniform`), never torch.rand: the reset hook
+    # initialises a batch of these envs at once, not one env at a time (reset_hook._task_initialize).
+    draws_per_env = True
 
     def __init__(
         self,

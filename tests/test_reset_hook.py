@@ -7,7 +7,7 @@ from scipy import stats
 import aced_maniskill.reset_hook as reset_hook
 from aced_maniskill.demos import DemoError, load_demos
 from aced_maniskill.vector_envs import CpuEnvFactory, env_kwargs, worker_context
-from conftest import assert_state_equal, cuda, leaves, make_env
+from conftest import GRASP_FLAG_COLUMNS, assert_state_equal, cuda, leaves, make_env
 
 C_MAX = 5
 
@@ -260,3 +260,138 @@ def test_gpu_batched_curriculum_reset(pick_demos):
     torch.testing.assert_close(after[others], before[others])
     assert not torch.allclose(after[subset], before[subset])
     env.close()
+
+
+# --- Starts as a function of each env's seed (the GPU path's per-env initialisation, on the CPU) -----------
+
+class TorchDrawingTask:
+    """Stands in for ManiSkill's own tasks on a batched sim: its start is drawn with torch.rand for the whole
+    batch, and its robot noise from the unbatched episode RNG (TableSceneBuilder without enhanced determinism)."""
+
+    def __init__(self, seeds):
+        from mani_skill.envs.utils.randomization.batched_rng import BatchedRNG
+
+        self.num_envs, self.device = len(seeds), torch.device("cpu")
+        self._episode_seed = np.asarray(seeds, dtype=np.int64)
+        self._batched_episode_rng = BatchedRNG.from_seeds(seeds)
+        self._episode_rng = self._batched_episode_rng[0]
+        self.scene = type("Scene", (), {})()
+        self.scene._reset_mask = torch.ones(self.num_envs, dtype=torch.bool)
+        self.starts = torch.zeros(self.num_envs, 2)
+        self.noise = torch.zeros(self.num_envs, 3)
+        self._load_scene({})  # the hook's per-env records
+
+    def _load_scene(self, options):
+        pass
+
+    def _initialize_episode(self, env_idx, options):
+        assert self.scene._reset_mask.sum() == len(env_idx)  # ManiSkill's setters write to the masked envs only
+        self.starts[env_idx] = torch.rand((len(env_idx), 2))
+        self.noise[env_idx] = torch.as_tensor(self._episode_rng.normal(0, 1, (len(env_idx), 3)), dtype=torch.float32)
+
+    def reseed(self, env, seed):
+        self._episode_seed[env] = seed
+        self._batched_episode_rng[[env]] = [np.random.RandomState(seed)]
+
+
+def test_a_batched_reset_of_a_torch_drawing_task_gives_each_env_its_own_seeds_start():
+    """ManiSkill seeds torch once per reset (from the first env's seed): a batch of envs drawing with torch.rand
+    would get starts that depend on the batch. The hook initialises such a task env by env, each from its seed."""
+    task = reset_hook.with_demo_resets(TorchDrawingTask)([5, 5, 6, 7])
+    task._initialize_episode(torch.arange(4), {})
+    starts, noise = task.starts.clone(), task.noise.clone()
+    assert torch.equal(starts[0], starts[1]) and torch.equal(noise[0], noise[1])  # the same seed, the same start
+    assert not torch.allclose(starts[0], starts[2]) and not torch.allclose(starts[2], starts[3])
+    # A partial reset of env 3 with seed 5 starts as env 0 did in the full batch.
+    task.reseed(3, 5)
+    task._initialize_episode([3], {})  # as a list: ManiSkill passes options["env_idx"] on as given
+    assert torch.equal(task.starts[3], starts[0]) and torch.equal(task.noise[3], noise[0])
+    assert torch.equal(task.starts[:3], starts[:3])  # the other envs were not touched
+
+
+def test_env_idx_as_a_list_an_array_or_a_tensor_gives_the_same_reset(pick_env):
+    base = pick_env.unwrapped
+    base.set_curriculum_stages(2)
+    states = []
+    for env_idx in ([0], np.array([0]), torch.tensor([0]), torch.tensor([0], device=base.device)):
+        obs, _ = pick_env.reset(seed=31, options=dict(env_idx=env_idx))
+        states.append((base.get_state().clone(), obs.clone()))
+    for state, obs in states[1:]:
+        assert torch.equal(state, states[0][0]) and torch.equal(obs, states[0][1])
+
+
+@pytest.mark.parametrize("env_id", ["PickCubeBinary-v1", "PickCube-v1"])
+def test_a_curriculum_start_after_a_pool_seed_episode_does_not_depend_on_that_seed(env_id, pick_demos, maniskill_demos):
+    """A pool seed seeds the episode, not the env's main RNG: the starts after it are the same whatever pool
+    seed came before (two envs given different pool seeds go on with the same curriculum starts)."""
+    import gymnasium as gym
+
+    path = pick_demos[0] if env_id == "PickCubeBinary-v1" else maniskill_demos[env_id]
+    after = []
+    for pool_seed in (5, 9):
+        env = gym.make(reset_hook.demo_reset_spec(env_id), obs_mode="state", control_mode="pd_ee_delta_pos")
+        base = env.unwrapped
+        env.reset(seed=0)
+        base.load_curriculum_demos(str(path), c_max=C_MAX)
+        base.set_curriculum_stages(0)
+        base.set_next_start_seeds(pool_seed)
+        _, info = env.reset()
+        assert int(info["start_seed"]) == pool_seed
+        base.set_curriculum_stages(2)
+        starts = []
+        for _ in range(3):
+            env.reset()
+            starts.append(base.get_state().clone())
+        after.append(torch.stack(starts))
+        env.close()
+    assert torch.equal(after[0], after[1])
+
+
+def test_a_demo_reset_without_recorded_obs_does_not_keep_the_last_episodes_grasp(pick_demos):
+    """Contact forces describe the previous episode until a sim step: a demo state loaded without its
+    observations gets the task's own observation, whose grasp flag must not be the last episode's."""
+    demos = load_demos(pick_demos[0])
+    flag = GRASP_FLAG_COLUMNS["PickCubeBinary-v1"][0]
+    env = make_env("PickCubeBinary-v1")
+    base = env.unwrapped
+    env.reset(seed=0)
+    base.load_curriculum_demos(str(pick_demos[0]), c_max=C_MAX, load_obs=False)
+    # End an episode holding the cube: a grasping demo state, one step with the gripper closed.
+    grasping = int((demos.obs[:, flag] == 1).nonzero()[0])
+    base.set_state_dict(demos.states_at(torch.tensor([grasping])))
+    _, _, _, _, info = env.step(torch.tensor([[0.0, 0.0, 0.0, -1.0]]))
+    assert bool(info["is_grasped"])
+    base.set_curriculum_stages(C_MAX)  # the demos' first section: reaching for the cube, not holding it
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        _, demo_ids, indices = base.last_demo_starts
+        assert demos.obs[demos.flat_index(demo_ids, indices), flag] == 0
+        assert obs[0, flag] == 0 and not bool(info["is_grasped"])
+        base.set_state_dict(demos.states_at(torch.tensor([grasping])))
+        env.step(torch.tensor([[0.0, 0.0, 0.0, -1.0]]))
+    env.close()
+
+
+@cuda
+@pytest.mark.parametrize("env_id", ["PickCube-v1", "StackCube-v1", "PickCubeBinary-v1"])
+def test_gpu_start_is_a_function_of_each_envs_seed(env_id):
+    """On the GPU sim, for ManiSkill's own tasks (torch.rand) and ours: envs given the same seed start alike,
+    whatever the batch; a partial reset from a pool seed starts as a full reset with that seed; a one-env
+    reset with the seed starts the same."""
+    import gymnasium as gym
+
+    spec = reset_hook.demo_reset_spec(env_id)
+    env = gym.make(spec, obs_mode="state", num_envs=4, sim_backend="gpu")
+    base = env.unwrapped
+    obs, _ = env.reset(seed=[5, 5, 6, 7])
+    state = base.get_state().clone()
+    torch.testing.assert_close(state[0], state[1])
+    assert not torch.allclose(state[0], state[2])
+    base.set_next_start_seeds(torch.tensor([-1, -1, -1, 5], device=base.device))
+    env.reset(options=dict(env_idx=torch.tensor([3], device=base.device)))
+    torch.testing.assert_close(base.get_state()[3], state[0])
+    env.close()
+    one = gym.make(spec, obs_mode="state", num_envs=1, sim_backend="gpu")
+    one_obs, _ = one.reset(seed=5)
+    torch.testing.assert_close(one_obs[0], obs[0])
+    one.close()

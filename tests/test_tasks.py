@@ -257,6 +257,10 @@ def test_gpu_sim_batched_success_is_per_env():
     pose = base.cube.pose.raw_pose.clone()
     pose[solved, :3] = base.goal_site.pose.p[solved]
     base.cube.set_pose(Pose.create(pose))
+    # A pose written outside _initialize_episode reaches the GPU sim only when applied (ManiSkill issue #758).
+    base.scene._gpu_apply_all()
+    base.scene.px.gpu_update_articulation_kinematics()
+    base.scene._gpu_fetch_all()
     _, reward, terminated, truncated, info = env.step(torch.zeros((16, 4), device=obs.device))
     assert torch.equal(info["success"], solved) and torch.equal(terminated, solved)
     assert torch.equal(reward, solved.float())

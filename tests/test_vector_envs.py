@@ -61,10 +61,10 @@ def test_autoreset_step_carries_the_finished_episodes_terms(backend, pick_demos)
                 break
         done = step.success.cpu()
         assert done.any(), "no success within 50 steps from the last stage"
-        assert step.terms["is_obj_placed"][done].all()
+        assert step.terms["is_obj_placed"].cpu()[done].all()  # terms stay on the sim's device
         # The reset observation of a finished env is no longer at the goal.
         assert (step.obs[done][:, -3:].norm(dim=1) > 0.025).all()
-        assert torch.equal(step.terms["is_obj_placed"], step.success.cpu())
+        assert torch.equal(step.terms["is_obj_placed"].cpu(), step.success.cpu())
     finally:
         envs.close()
 
