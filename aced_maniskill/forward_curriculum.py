@@ -26,7 +26,8 @@ def rank_weights(values: np.ndarray, temperature: float) -> np.ndarray:
     """Normalised (1 / rank)^(1 / temperature), the highest value ranked first. Tied values share the
     rank of the last of them (RFCL's 'rankmin'): rank = the number of values at least as high, plus 1."""
     values = np.asarray(values, dtype=np.float64)
-    at_least = (values[None, :] >= values[:, None]).sum(1)
+    # The count of values >= each one, by a sort (O(P log P); the pairwise comparison was O(P^2) a draw).
+    at_least = len(values) - np.searchsorted(np.sort(values), values, side="left")
     weights = (1.0 / (at_least + 1)) ** (1.0 / temperature)
     return weights / weights.sum()
 
@@ -61,11 +62,23 @@ class ForwardCurriculum:
 
     def draw(self) -> int:
         """One start seed; every seed grows one draw staler, the drawn one starts again at 0."""
-        i = int(self.rng.choice(len(self.pool_seeds), p=self.probs()))
-        self.staleness += 1
-        self.staleness[i] = 0
-        self.num_draws += 1
-        return int(self.pool_seeds[i])
+        return int(self.draw_many(1)[0])
+
+    def draw_many(self, k: int) -> np.ndarray:
+        """k start seeds, exactly as k calls of `draw()` would give them (the many envs of a GPU step that
+        finish together): the scores are ranked once, since no episode is recorded between the draws; only
+        the staleness, which every draw changes, is ranked again for each."""
+        by_score = rank_weights(seed_scores(self.history), self.temperature)
+        seeds = np.empty(k, dtype=np.int64)
+        for j in range(k):
+            by_staleness = rank_weights(self.staleness, self.temperature)
+            p = (1 - self.staleness_coef) * by_score + self.staleness_coef * by_staleness
+            i = int(self.rng.choice(len(self.pool_seeds), p=p))
+            self.staleness += 1
+            self.staleness[i] = 0
+            seeds[j] = self.pool_seeds[i]
+        self.num_draws += k
+        return seeds
 
     def record(self, pool_seed: int, success: bool) -> None:
         """The outcome of an episode that started from `pool_seed`."""

@@ -194,7 +194,8 @@ class HindsightRelabeller:
         self.layout, self.ratio = layout, ratio
 
     def __call__(self, buffer, idx: torch.Tensor, batch: dict, generator: Optional[torch.Generator] = None) -> dict:
-        chosen = (torch.rand(len(idx), generator=generator, device="cpu") < self.ratio).to(idx.device)
+        device = generator.device if generator is not None else idx.device
+        chosen = (torch.rand(len(idx), generator=generator, device=device) < self.ratio).to(idx.device)
         rows = chosen.nonzero().flatten()
         if len(rows) == 0:
             return dict(batch, relabelled=chosen)

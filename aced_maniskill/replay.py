@@ -107,7 +107,9 @@ class ReplayBuffer:
     def sample_indices(self, n: int, generator: Optional[torch.Generator] = None) -> torch.Tensor:
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        return torch.randint(self.size, (n,), generator=generator, device="cpu").to(self.device)
+        # Drawn where the generator lives (a test's CPU generator), else on the buffer's device: no copy per batch.
+        device = generator.device if generator is not None else self.device
+        return torch.randint(self.size, (n,), generator=generator, device=device).to(self.device)
 
     def sample(self, n: int, generator: Optional[torch.Generator] = None, relabel=None) -> dict:
         """`relabel(buffer, idx, batch, generator) -> batch`: hindsight goals for some of the batch."""
@@ -121,7 +123,8 @@ class ReplayBuffer:
         if self.stride is None:
             raise ValueError("this buffer holds no episode records (add transitions with done=...)")
         left = self.episode_length[self.episode[idx]] - self.step[idx]  # steps from this one to the last stored
-        u = torch.rand(len(idx), generator=generator, device="cpu").to(self.device)
+        u = torch.rand(len(idx), generator=generator, device=generator.device if generator is not None else self.device)
+        u = u.to(self.device)
         offset = (u * left).long().clamp(max=left - 1)
         return (idx + offset * self.stride) % self.capacity
 

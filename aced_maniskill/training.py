@@ -86,10 +86,13 @@ class EpisodeTracker:
         """Draw the next start seed of each of `envs` that is due one; push them if anything changed."""
         if self.forward is None:
             return
-        before, drew, on = self._start_seeds.copy(), False, self._forward_on()
-        for env in envs:
-            self._start_seeds[env] = self.forward.draw() if on[env] else -1
-            drew |= bool(on[env])
+        before, on = self._start_seeds.copy(), self._forward_on()
+        envs = np.asarray(list(envs), dtype=np.int64)
+        due = envs[on[envs]]
+        self._start_seeds[envs[~on[envs]]] = -1
+        drew = len(due) > 0
+        if drew:  # one ranking of the pool for all of them
+            self._start_seeds[due] = self.forward.draw_many(len(due))
         # A drawn seed is always pushed: the env cleared the one its reset used.
         if drew or not np.array_equal(before, self._start_seeds):
             self.envs.set_next_start_seeds(self._start_seeds)
@@ -142,16 +145,22 @@ class EpisodeTracker:
         if not done.any():
             return
         finished = done.nonzero().flatten().tolist()
+        # What the loop reads, copied to the host once per step (a GPU step would sync once per env and field).
+        stages = step.episode_stage.cpu().numpy() if self.controller is not None else None
+        success = step.success.cpu().numpy()
+        returns = self.episode_return.numpy()
+        start_seeds = (step.episode_start_seed.cpu().numpy()
+                       if self.forward is not None and step.episode_start_seed is not None else None)
         for env in finished:
-            stage = int(step.episode_stage[env]) if self.controller is not None else NORMAL_STAGE
-            ret = float(self.episode_return[env])
-            if self.forward is not None and step.episode_start_seed is not None and int(step.episode_start_seed[env]) >= 0:
-                self.forward.record(int(step.episode_start_seed[env]), bool(step.success[env]))
+            stage = int(stages[env]) if stages is not None else NORMAL_STAGE
+            ret = float(returns[env])
+            if start_seeds is not None and start_seeds[env] >= 0:
+                self.forward.record(int(start_seeds[env]), bool(success[env]))
             if self.controller is not None:
                 self.controller.record_episode(env, ret, stage)
             period = self._period[stage]
             period[0] += 1
-            period[1] += float(step.success[env])
+            period[1] += float(success[env])
             period[2] += ret
             counts = self.summary["episodes_per_stage"]
             counts[str(stage)] = counts.get(str(stage), 0) + 1

@@ -63,6 +63,17 @@ def env_kwargs(control_mode: str, reward_mode: str = "sparse", goal_thresh: Opti
     return kwargs
 
 
+def render_kwargs(kwargs: dict, video_dir: Optional[str]) -> dict:
+    """The env kwargs with rendering set up for a video, or off: state observations need no render device
+    (and a CPU worker starts ~1 s faster without one)."""
+    kwargs = dict(kwargs)
+    if video_dir is not None:
+        kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
+    else:
+        kwargs.setdefault("render_backend", "none")
+    return kwargs
+
+
 class _StageCache:
     """Pushing stages to CPU workers is an IPC round trip: skip pushes that change nothing."""
 
@@ -95,12 +106,7 @@ class CpuEnvFactory:
         self.env_id, self.seed, self.kwargs, self.video_dir = env_id, seed, kwargs, video_dir
 
     def worker_kwargs(self) -> dict:
-        kwargs = dict(self.kwargs)
-        if self.video_dir is not None:
-            kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
-        else:  # state observations need no renderer: skipping its set-up makes a worker ~1 s faster to start
-            kwargs.setdefault("render_backend", "none")
-        return kwargs
+        return render_kwargs(self.kwargs, self.video_dir)
 
     def __call__(self):
         import signal
@@ -265,16 +271,14 @@ class GpuVectorEnv(_StageCache):
         from mani_skill.utils.wrappers.record import RecordEpisode
         from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-        kwargs = dict(kwargs)
-        if video_dir is not None:
-            kwargs.update(render_mode="rgb_array", human_render_camera_configs=dict(width=256, height=256))
         from aced_maniskill.reset_hook import demo_reset_spec
 
-        env = gym.make(demo_reset_spec(env_id), num_envs=num_envs, sim_backend="gpu", **kwargs)
+        env = gym.make(demo_reset_spec(env_id), num_envs=num_envs, sim_backend="gpu", **render_kwargs(kwargs, video_dir))
+        self._recorder = None
         if video_dir is not None:
-            env = RecordEpisode(env, video_dir, save_trajectory=False, save_video=True,
-                                max_steps_per_video=gym_utils.find_max_episode_steps_value(env),
-                                avoid_overwriting_video=True)
+            env = self._recorder = RecordEpisode(env, video_dir, save_trajectory=False, save_video=True,
+                                                 max_steps_per_video=gym_utils.find_max_episode_steps_value(env),
+                                                 avoid_overwriting_video=True)
         self.envs = ManiSkillVectorEnv(env, num_envs, auto_reset=autoreset, ignore_terminations=False)
         self.base = self.envs.unwrapped
         self.num_envs = num_envs
@@ -283,6 +287,10 @@ class GpuVectorEnv(_StageCache):
         self.action_dim = self.envs.single_action_space.shape[0]
 
     def reset(self, seed: Union[int, Sequence[int], None] = None) -> torch.Tensor:
+        if self._recorder is not None:
+            # On the GPU sim RecordEpisode writes a video every max-steps steps, not at resets: an evaluation
+            # round that ended early would run on into the next round's video, which then lacks its reset frame.
+            self._recorder.flush_video()
         obs, _ = self.envs.reset(seed=list(seed) if isinstance(seed, (list, tuple, range)) else seed)
         return obs.float()
 

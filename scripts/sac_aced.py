@@ -409,7 +409,8 @@ class Learner:
         """One gradient update of the critics (and, every policy_frequency updates, actor and alpha)."""
         args, sac = self.args, self.sac
         x, next_x = self.normalizer(batch["obs"]), self.normalizer(batch["next_obs"])
-        alpha = self.log_alpha.exp().item() if sac else 0.0
+        # Tensors, not floats: a float would sync the GPU several times per update; the loop logs the last update's.
+        alpha = self.log_alpha.detach().exp() if sac else 0.0
         with torch.no_grad():
             if sac:
                 next_action, next_log_prob = self.actor(next_x)
@@ -423,7 +424,7 @@ class Learner:
         self.q_optimizer.zero_grad()
         q_loss.backward()
         self.q_optimizer.step()
-        stats = dict(q_loss=q_loss.item(), q_mean=q.mean().item(), target_mean=target.mean().item())
+        stats = dict(q_loss=q_loss.detach(), q_mean=q.detach().mean(), target_mean=target.mean())
         self.num_updates += 1
         if self.num_updates % args.policy_frequency == 0:
             # The actor's loss needs the critics' gradient in the action only: frozen critics skip
@@ -438,13 +439,13 @@ class Learner:
             actor_loss.backward()
             self.actor_optimizer.step()
             self.qf.requires_grad_(True)
-            stats["actor_loss"] = actor_loss.item()
+            stats["actor_loss"] = actor_loss.detach()
             if sac and args.autotune:
                 alpha_loss = temperature_loss(self.log_alpha, log_prob, self.target_entropy)
                 self.alpha_optimizer.zero_grad()
                 alpha_loss.backward()
                 self.alpha_optimizer.step()
-                stats["entropy"] = -log_prob.mean().item()
+                stats["entropy"] = -log_prob.detach().mean()
         if self.num_updates % args.target_period == 0:
             polyak_update(self.qf, self.qf_target, args.tau)
             if self.actor_target is not None:
@@ -648,6 +649,7 @@ def main(args: Args):
                 summary["kept_replay"] = dict(step=global_step, transitions=len(offline_rb))
                 print(f"every worker on normal resets: {len(offline_rb)} transitions kept as offline replay", flush=True)
             period = tracker.pop_period()
+            stats = {key: float(value) for key, value in stats.items()}  # one copy to the host per iteration
             seconds = time.time() - iteration_start
             sps = int(iteration_steps / seconds)
             for key, value in stats.items():

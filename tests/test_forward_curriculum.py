@@ -53,6 +53,37 @@ def test_draws_follow_the_probabilities():
     assert stats.chisquare(counts, expected).pvalue > 1e-3
 
 
+def test_rank_weights_match_the_pairwise_count_on_a_large_pool():
+    """The sorted count of values at least as high equals the pairwise one it replaced, ties included."""
+    values = np.random.default_rng(3).integers(0, 40, 500).astype(np.float64)
+    at_least = (values[None, :] >= values[:, None]).sum(1)
+    np.testing.assert_allclose(rank_weights(values, 0.3), normalised((1.0 / (at_least + 1)) ** (1 / 0.3)), rtol=1e-12)
+
+
+def pool_in_mid_training(seed=0, size=12):
+    curriculum = ForwardCurriculum(range(size), seed=seed)
+    rng = np.random.default_rng(7)
+    curriculum.history = (rng.random((size, 5)) < rng.random((size, 1))).astype(np.int8)
+    curriculum.staleness = rng.integers(0, 30, size)
+    return curriculum
+
+
+def test_one_batched_draw_of_k_seeds_is_k_single_draws():
+    """From the same pool state, draw_many(k) gives the seeds, staleness and RNG state of k draws in a row
+    (so also their distribution), and its draws follow the pool's probabilities."""
+    k, rounds = 8, 300
+    batched = []
+    for r in range(rounds):
+        a, b = pool_in_mid_training(seed=r), pool_in_mid_training(seed=r)
+        single = [a.draw() for _ in range(k)]
+        many = b.draw_many(k).tolist()
+        assert many == single and b.staleness.tolist() == a.staleness.tolist() and b.num_draws == a.num_draws == k
+        assert b.rng.bit_generator.state == a.rng.bit_generator.state
+        batched.append(many[0])
+    start = pool_in_mid_training()
+    assert stats.chisquare(np.bincount(batched, minlength=12), start.probs() * rounds).pvalue > 1e-3
+
+
 def test_record_keeps_the_last_five_and_staleness_counts_draws():
     curriculum = ForwardCurriculum([10, 11, 12], seed=0)
     for outcome in [1, 1, 0, 0, 0, 0, 1]:

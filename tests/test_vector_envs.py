@@ -122,3 +122,36 @@ def test_evaluation_names_the_seeds_of_the_failed_episodes():
     """Five episodes over two envs (the last batch runs one): seeds 20, 22, 24 failed."""
     result = evaluate(AlternatingEnvs(), lambda obs: torch.zeros(2, 1), 5, seed=20)
     assert result["success_rate"] == 2 / 5 and result["failed_seeds"] == [20, 22, 24]
+
+
+def test_gpu_envs_are_made_without_a_renderer_unless_a_video_is_asked_for(monkeypatch):
+    """GpuVectorEnv's kwargs to gym.make (caught before any GPU is needed): state training needs no render device."""
+    import gymnasium as gym
+
+    from aced_maniskill.vector_envs import GpuVectorEnv
+
+    made = []
+
+    def fake_make(spec, **kwargs):
+        made.append(kwargs)
+        raise RuntimeError("made")
+
+    monkeypatch.setattr(gym, "make", fake_make)
+    for video_dir in (None, "videos"):
+        with pytest.raises(RuntimeError, match="made"):
+            GpuVectorEnv("PickCubeBinary-v1", 4, 0, env_kwargs("pd_ee_delta_pos"), video_dir=video_dir)
+    assert made[0]["render_backend"] == "none" and "render_mode" not in made[0]
+    assert "render_backend" not in made[1] and made[1]["render_mode"] == "rgb_array"
+
+
+def test_a_gpu_evaluation_round_starts_a_new_video():
+    """RecordEpisode writes a GPU video every max-steps steps only: each reset flushes the last round's first."""
+    from aced_maniskill.vector_envs import GpuVectorEnv
+
+    calls = []
+    envs = object.__new__(GpuVectorEnv)
+    envs._recorder = type("Recorder", (), {"flush_video": lambda self: calls.append("flush")})()
+    envs.envs = type("Envs", (), {"reset": lambda self, seed=None: calls.append(("reset", seed)) or (torch.zeros(2, 1), {})})()
+    envs.reset(seed=range(3, 5))
+    envs.reset(seed=range(5, 7))
+    assert calls == ["flush", ("reset", [3, 4]), "flush", ("reset", [5, 6])]
