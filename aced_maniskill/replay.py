@@ -7,6 +7,9 @@ from typing import Optional, Sequence
 import torch
 
 FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
+# Every buffer also marks its demo transitions (the offline buffer's demos, not the curriculum's kept
+# transitions beside them): the actor's BC term (--actor-bc-coef) applies to those rows only.
+MARKED = FIELDS + ("demo",)
 
 
 class ReplayBuffer:
@@ -30,6 +33,7 @@ class ReplayBuffer:
             rewards=torch.zeros(capacity, device=self.device),
             next_obs=torch.zeros((capacity, obs_dim), device=self.device),
             terminated=torch.zeros(capacity, dtype=torch.bool, device=self.device),
+            demo=torch.zeros(capacity, dtype=torch.bool, device=self.device),
         )
         self.pos, self.size = 0, 0
         self.stride: Optional[int] = None  # envs per add, once episodes are recorded
@@ -40,16 +44,19 @@ class ReplayBuffer:
         self.next_episode = 0
 
     @classmethod
-    def from_transitions(cls, transitions: dict, device="cpu") -> "ReplayBuffer":
+    def from_transitions(cls, transitions: dict, device="cpu", demo: bool = False) -> "ReplayBuffer":
+        """A full buffer of `transitions`; `demo` marks them all as demo transitions (where they carry no marks)."""
         n = len(transitions["obs"])
         buf = cls(n, transitions["obs"].shape[1], transitions["actions"].shape[1], device)
+        if "demo" not in transitions:
+            transitions = dict(transitions, demo=torch.full((n,), demo, dtype=torch.bool))
         buf.add(**transitions)
         return buf
 
     @classmethod
-    def from_episodes(cls, transitions: dict, lengths: Sequence[int], device="cpu") -> "ReplayBuffer":
+    def from_episodes(cls, transitions: dict, lengths: Sequence[int], device="cpu", demo: bool = False) -> "ReplayBuffer":
         """A fixed buffer of whole episodes stored one after another (demos), with their episode records."""
-        buf = cls.from_transitions(transitions, device)
+        buf = cls.from_transitions(transitions, device, demo)
         lengths = torch.as_tensor(list(lengths), dtype=torch.long, device=buf.device)
         if int(lengths.sum()) != len(buf):
             raise ValueError(f"episode lengths sum to {int(lengths.sum())}, not the {len(buf)} transitions")
@@ -63,9 +70,11 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, actions, rewards, next_obs, terminated, done=None) -> None:
-        """Append a batch of transitions, overwriting the oldest once full; with `done`, one per env."""
-        batch = dict(obs=obs, actions=actions, rewards=rewards, next_obs=next_obs, terminated=terminated)
+    def add(self, obs, actions, rewards, next_obs, terminated, done=None, demo=None) -> None:
+        """Append a batch of transitions, overwriting the oldest once full; with `done`, one per env. `demo`
+        marks demo transitions (default: none are)."""
+        demo = torch.zeros(len(obs), dtype=torch.bool) if demo is None else demo
+        batch = dict(obs=obs, actions=actions, rewards=rewards, next_obs=next_obs, terminated=terminated, demo=demo)
         n = len(obs)
         if n > self.capacity:  # only the newest capacity of them survive anyway
             if done is not None:
@@ -183,7 +192,7 @@ def keep_replay(online: ReplayBuffer, demos: Optional[ReplayBuffer]) -> ReplayBu
     """RFCL's second stage: the online transitions so far, with the demo transitions, as one fixed
     offline buffer (sampled uniformly, so the demos keep their share of it, not of each batch)."""
     parts = [online.transitions()] + ([demos.transitions()] if demos is not None and len(demos) else [])
-    return ReplayBuffer.from_transitions({key: torch.cat([p[key] for p in parts]) for key in FIELDS}, online.device)
+    return ReplayBuffer.from_transitions({key: torch.cat([p[key] for p in parts]) for key in MARKED}, online.device)
 
 
 def sample_mixed(online: ReplayBuffer, demos: Optional[ReplayBuffer], batch_size: int, demo_ratio: float,
@@ -195,4 +204,4 @@ def sample_mixed(online: ReplayBuffer, demos: Optional[ReplayBuffer], batch_size
     parts = [online.sample(batch_size - num_demo, generator, relabel)]
     if num_demo:
         parts.append(demos.sample(num_demo, generator, relabel if relabel_demos else None))
-    return {key: torch.cat([p[key] for p in parts]) for key in FIELDS}
+    return {key: torch.cat([p[key] for p in parts]) for key in MARKED}

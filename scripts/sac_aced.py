@@ -124,6 +124,11 @@ class Args:
     switch), or per env as soon as the worker it runs next is"""
     bc_epochs: int = 0
     """BC warm start of the actor (most epochs, held-out early stopping; 0: none)"""
+    actor_bc_coef: float = 0.0
+    """lambda of a BC term in every actor update (Nair et al. 2018): lambda x the mean over the batch's demo
+    transitions of ||pi(s) - a_demo||^2 (SAC: the mean action), where the Q filter keeps it (0: off)"""
+    q_filter: bool = True
+    """keep the BC term only where the critics prefer the demo action, Q(s, a_demo) > Q(s, pi(s))"""
 
     # Off-policy learning
     total_timesteps: int = 300_000
@@ -252,6 +257,10 @@ def resolve_defaults(args: Args) -> Args:
         raise UsageError(f"--her-goals {args.her_goals} chooses HER's relabelled goals: give --her-ratio too")
     if args.her_demos and not (args.her_ratio and args.demo_replay):
         raise UsageError("--her-demos relabels the demo transitions in replay: give --her-ratio, and keep --demo-replay")
+    if args.actor_bc_coef < 0:
+        raise UsageError(f"--actor-bc-coef weighs a loss term: it must be 0 (off) or more, got {args.actor_bc_coef}")
+    if args.actor_bc_coef and not args.demo_replay:
+        raise UsageError("--actor-bc-coef clones the demo transitions of each batch: keep --demo-replay")
     if args.her_demos and args.keep_curriculum_replay:
         raise UsageError("--her-demos with --keep-curriculum-replay: the kept buffer has no episode records to relabel from")
     args.demo_ratio_after = args.demo_ratio if args.demo_ratio_after is None else args.demo_ratio_after
@@ -359,6 +368,16 @@ def sac_actor_loss(q_pi, log_prob, alpha: float):
     return (alpha * log_prob - q_pi.mean(0)).mean()
 
 
+def q_filtered_bc_loss(policy_action, demo_action, q_demo, q_policy, demo, q_filter: bool = True):
+    """(loss, kept fraction) of Nair et al.'s BC term: the mean over the demo rows (`demo`, [B] bool) of
+    1[Q(s, a_demo) > Q(s, pi(s))] * ||pi(s) - a_demo||^2 (the indicator 1 without the filter). q_demo,
+    q_policy: [B] critic values; the kept fraction is of the demo rows. No host sync: empty demo parts give 0."""
+    keep = demo & (q_demo > q_policy) if q_filter else demo
+    num_demo = demo.sum().clamp(min=1)
+    squared = ((policy_action - demo_action) ** 2).sum(-1)
+    return (squared * keep).sum() / num_demo, keep.sum() / num_demo
+
+
 def temperature_loss(log_alpha, log_prob, target_entropy: float):
     """-alpha * E[log pi + target entropy]: alpha rises while the entropy is below the target."""
     return -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
@@ -435,6 +454,10 @@ class Learner:
                 actor_loss = sac_actor_loss(self.qf(x, action), log_prob, alpha)
             else:
                 actor_loss = -self.qf(x, self.actor.deterministic(x))[0].mean()
+            if args.actor_bc_coef:
+                bc_loss, kept = self.bc_term(x, batch)
+                actor_loss = actor_loss + args.actor_bc_coef * bc_loss
+                stats.update(bc_loss=bc_loss.detach(), bc_kept_fraction=kept)
             self.actor_optimizer.zero_grad()
             actor_loss.backward()
             self.actor_optimizer.step()
@@ -451,6 +474,15 @@ class Learner:
             if self.actor_target is not None:
                 polyak_update(self.actor, self.actor_target, args.tau)
         return stats
+
+    def bc_term(self, x, batch: dict):
+        """The actor's Q-filtered BC term on the batch's demo rows (its gradient reaches the actor only)."""
+        policy_action = self.actor.deterministic(x)  # SAC: the mean action
+        demo_action = batch["actions"]
+        with torch.no_grad():
+            q_demo = self.qf(x, demo_action).mean(0)
+            q_policy = self.qf(x, policy_action).mean(0)
+        return q_filtered_bc_loss(policy_action, demo_action, q_demo, q_policy, batch["demo"], self.args.q_filter)
 
     def state_dict(self) -> dict:
         return dict(actor=self.actor.state_dict(), qf=self.qf.state_dict(), qf_target=self.qf_target.state_dict(),
@@ -539,8 +571,8 @@ def main(args: Args):
     # The fixed part of every batch: the demo transitions, joined by the curriculum's with --keep-curriculum-replay.
     offline_rb = None
     if args.demo_replay:
-        offline_rb = (ReplayBuffer.from_episodes(demos.transitions(), (demos.num_states - 1).tolist(), device)
-                      if args.her_demos else ReplayBuffer.from_transitions(demos.transitions(), device))
+        offline_rb = (ReplayBuffer.from_episodes(demos.transitions(), (demos.num_states - 1).tolist(), device, demo=True)
+                      if args.her_demos else ReplayBuffer.from_transitions(demos.transitions(), device, demo=True))
     relabel = None
     if args.her_ratio:
         layout = GoalLayout(goal_spec(args.env_id), eval_envs.obs_columns(), eval_envs.task_attr("goal_thresh"))

@@ -19,7 +19,7 @@ def __getattr__(name):
     if name == "cuda":  # `from conftest import cuda`, in the test processes only
         import torch
 
-        return pytest.mark.skipif(not torch.cuda.is_available(), reason="GPU sim needs CUDA")
+        return pytest.mark.skipif(not torch.cuda.is_available(), reason=GPU_REASON)
     raise AttributeError(name)
 
 
@@ -144,12 +144,19 @@ FILE_SECONDS = {
     "test_tasks.py": 56, "test_ppo.py": 51, "test_fresh_goals.py": 50, "test_fresh_objects.py": 45, "test_signals.py": 45, "test_kept_replay.py": 50,
     "test_forward_curriculum.py": 37, "test_ppo_curriculum.py": 36, "test_goals.py": 80, "test_any_task.py": 33,
     "test_demos.py": 32, "test_reset_hook.py": 28, "test_train_spawn.py": 30, "test_updates.py": 10,
-    "test_vector_envs.py": 8,
+    "test_vector_envs.py": 8, "test_gpu_runs.py": 0,
 }
+
+
+GPU_REASON = "GPU sim needs CUDA"
 
 
 def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))  # stable: a file's tests keep their order
+    # `pytest -m gpu` selects the CUDA tests (scripts/device_check.py runs them on a GPU machine).
+    for item in items:
+        if any(m.kwargs.get("reason") == GPU_REASON for m in item.iter_markers("skipif")):
+            item.add_marker(pytest.mark.gpu)
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -62,6 +62,48 @@ def test_temperature_loss_by_hand_and_its_gradient_direction():
     assert log_alpha.grad > 0  # gradient descent lowers alpha
 
 
+def test_q_filtered_bc_by_hand():
+    """Rows 0-2 are demo rows, row 3 online. The critics prefer the demo action in rows 0 and 2 (and 3, which is
+    not a demo row): the term is the mean over the 3 demo rows of the kept squared distances. Fails on a flipped
+    comparison (row 1 kept instead), on the filter applied to online rows (row 3 counted), or on a mean over the batch."""
+    policy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0], [3.0, 0.0]])
+    demo_action = torch.zeros(4, 2)  # squared distances 0, 1, 4, 9
+    q_demo, q_policy = torch.tensor([1.0, 0.0, 2.0, 5.0]), torch.tensor([0.0, 1.0, 1.0, 0.0])
+    demo = torch.tensor([True, True, True, False])
+    loss, kept = sac_aced.q_filtered_bc_loss(policy, demo_action, q_demo, q_policy, demo)
+    assert float(loss) == pytest.approx((0 + 4) / 3) and float(kept) == pytest.approx(2 / 3)
+    loss, kept = sac_aced.q_filtered_bc_loss(policy, demo_action, q_demo, q_policy, demo, q_filter=False)
+    assert float(loss) == pytest.approx((0 + 1 + 4) / 3) and float(kept) == 1.0
+    loss, kept = sac_aced.q_filtered_bc_loss(policy, demo_action, q_demo, q_policy, torch.zeros(4, dtype=torch.bool))
+    assert float(loss) == 0 and float(kept) == 0  # no demo rows: no term, and no division by zero
+
+
+@pytest.mark.parametrize("algo", ["sac", "ddpg"])
+def test_actor_bc_coef_zero_leaves_the_update_as_it_was_and_a_positive_one_clones_the_demos(algo):
+    """lambda = 0: the same parameters whatever rows are marked demo (the term is not computed). lambda > 0 without
+    the filter: a few hundred updates pull the policy to the demo action on demo rows, away from the reward's best."""
+    batch = dict(bandit_batch(64, torch.Generator().manual_seed(4)))
+    results = []
+    for demo in (torch.zeros(64, dtype=torch.bool), torch.ones(64, dtype=torch.bool)):
+        torch.manual_seed(0)
+        agent = learner(algo)
+        agent.update(dict(batch, demo=demo))
+        results.append([p.detach().clone() for p in agent.actor.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*results))
+    torch.manual_seed(0)
+    agent = learner(algo, actor_bc_coef=10.0, q_filter=False, policy_lr=3e-3)
+    target = torch.tensor([-0.5, 0.5])
+    gen = torch.Generator().manual_seed(5)
+    for _ in range(300):
+        b = bandit_batch(128, gen)
+        b["actions"][:64] = target  # demo rows: the demonstrator always takes `target`
+        b["rewards"][:64] = -((target - BEST) ** 2).sum()
+        stats = agent.update(dict(b, demo=torch.arange(128) < 64))
+    probe = torch.randn(256, OBS_DIM, generator=gen)
+    assert (agent.policy(probe) - target).norm(dim=1).mean() < 0.15
+    assert float(stats["bc_kept_fraction"]) == 1.0 and "bc_loss" in stats
+
+
 def test_polyak_update_moves_the_target_only():
     """Fails with the arguments swapped (the online network dragged to the target)."""
     online, target = nn.Linear(2, 1), nn.Linear(2, 1)
