@@ -6,10 +6,12 @@ from typing import Optional
 
 import torch
 
+from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.demo_generation import ensure_default_demos
 from aced_maniskill.demos import DemoSet, load_demos
 from aced_maniskill.errors import UsageError, flag
 from aced_maniskill.forward_curriculum import ForwardCurriculum, pool_seeds
+from aced_maniskill.per_demo_curriculum import PerDemoCurriculum
 
 # The paper's per-task settings (Appendix A): PPO clip, Adam lr, gradient clipping, threshold phi.
 TASK_DEFAULTS = {
@@ -64,6 +66,12 @@ def check_args(args) -> None:
               "batch_size", "utd")
     if args.total_timesteps < 0:
         raise UsageError(f"--total-timesteps must be 0 (no RL) or more, got {args.total_timesteps}")
+    curriculum = getattr(args, "curriculum", "sections")
+    if getattr(args, "reverse_step_size", 1) < 1:
+        raise UsageError(f"--reverse-step-size moves a demo's start back by that many steps: it must be at least 1, "
+                         f"got {args.reverse_step_size}")
+    if curriculum != "sections" and not args.aced:
+        raise UsageError(f"--curriculum {curriculum} is a reverse curriculum over the demos: drop --no-aced")
     if args.threshold is not None and not 0 < args.threshold <= 1:
         raise UsageError(f"--threshold must lie in (0, 1] (returns are 0 or 1), got {args.threshold}")
     spawn = getattr(args, "train_cube_spawn", None)
@@ -85,6 +93,14 @@ def check_args(args) -> None:
         if not 0 <= when_solved <= 1:
             raise UsageError(f"--train-cube-spawn-when-solved is a fraction of the pool: it must lie in [0, 1], "
                              f"got {when_solved}")
+
+
+def reverse_curriculum(curriculum: str, num_envs: int, c_max: int, threshold: float, check_period: int, window: int,
+                       num_workers: int, demo_num_states, step_size: int):
+    """The run's reverse curriculum: ACED's sections (Algorithm 1, W workers) or RFCL's per-demo frontiers."""
+    if curriculum == "per-demo":
+        return PerDemoCurriculum([int(n) for n in demo_num_states], num_envs, step_size, window, threshold)
+    return CurriculumController(num_envs, c_max, threshold, check_period, window, num_workers=num_workers)
 
 
 def training_spawn(args) -> Optional[float]:

@@ -16,11 +16,13 @@ import contextlib
 import dataclasses
 from typing import Optional, Sequence, Union
 
+import numpy as np
 import torch
 
 from mani_skill.utils import common, tree
 
 from aced_maniskill.curriculum import NORMAL_STAGE, check_demo_lengths, check_stages, sample_demo_starts
+from aced_maniskill.per_demo_curriculum import sample_per_demo_starts
 from aced_maniskill.demos import DemoSet, check_state_layout, demos_have_obs, load_demos
 
 # The info flags that say how an episode started (not terms of the task's evaluation).
@@ -31,6 +33,7 @@ class DemoResetMixin:
     """Put before a ManiSkill task class in the bases (see `with_demo_resets`)."""
 
     _demos: Optional[DemoSet] = None
+    _frontier = None
 
     def load_curriculum_demos(
         self, path: str, num_demos: Optional[int] = None, c_max: int = 5, traj_ids: Optional[Sequence[int]] = None,
@@ -60,6 +63,35 @@ class DemoResetMixin:
         self._demos = demos
         self._c_max = c_max
         self._stages = torch.ones(self.num_envs, dtype=torch.long, device=self.device)
+        self._frontier = None  # ACED's sections until a per-demo frontier is pushed
+
+    def set_demo_frontier(self, frontier, probs) -> None:
+        """Per demo, the start step of its reverse curriculum and the chance a reset picks it (RFCL's per-demo
+        curriculum, aced_maniskill.per_demo_curriculum): envs in a curriculum stage then start near their
+        demo's frontier instead of in section C. None goes back to the sections."""
+        if self._demos is None:
+            raise RuntimeError("load demos with load_curriculum_demos(...) before setting a per-demo frontier")
+        if frontier is None:
+            self._frontier = None
+            return
+        frontier = torch.as_tensor(np.asarray(frontier) if not isinstance(frontier, torch.Tensor) else frontier,
+                                   dtype=torch.long, device=self.device).reshape(-1)
+        probs = torch.as_tensor(np.asarray(probs) if not isinstance(probs, torch.Tensor) else probs,
+                                dtype=torch.float64, device=self.device).reshape(-1)
+        if len(frontier) != self._demos.num_demos or len(probs) != self._demos.num_demos:
+            raise ValueError(f"got a frontier of {len(frontier)} and {len(probs)} probabilities for {self._demos.num_demos} demos")
+        if bool(((frontier < 0) | (frontier >= self._demos.num_states.to(self.device))).any()):
+            raise ValueError("a demo's frontier must be one of its states")
+        self._frontier = (frontier, probs)
+
+    @property
+    def demo_frontier(self):
+        return None if self._frontier is None else (self._frontier[0].clone(), self._frontier[1].clone())
+
+    @demo_frontier.setter
+    def demo_frontier(self, value) -> None:
+        # Lets a gymnasium vector env push the frontier to every worker: set_attr("demo_frontier", [...]).
+        self.set_demo_frontier(*value) if value is not None else self.set_demo_frontier(None, None)
 
     def set_curriculum_stages(self, stages: Union[int, Sequence[int], torch.Tensor]) -> None:
         """Stage per env: 1..C_max for curriculum resets, 0 for the task's own resets."""
@@ -161,6 +193,8 @@ class DemoResetMixin:
                                   device=self.device).long().reshape(-1)
         self._pending_demo_obs = None
         self._episode_stage[env_idx] = NORMAL_STAGE
+        self._episode_demo[env_idx] = -1
+        self._episode_demo_start[env_idx] = -1
         self._episode_fresh_goal[env_idx] = False
         self._episode_fresh_objects[env_idx] = False
         self._pending_own_obs = None
@@ -178,8 +212,15 @@ class DemoResetMixin:
         if len(env_ids) == 0:
             return
         uniforms = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (2,))
-        uniforms = torch.as_tensor(uniforms, dtype=torch.float32).reshape(len(env_ids), 2)
-        demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max, uniforms)
+        if self._frontier is None:
+            uniforms = torch.as_tensor(uniforms, dtype=torch.float32).reshape(len(env_ids), 2)
+            demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max, uniforms)
+        else:
+            uniforms = torch.as_tensor(uniforms, dtype=torch.float64).reshape(len(env_ids), 2)
+            frontier, probs = self._frontier
+            demo_ids, indices = sample_per_demo_starts(frontier, self._demos.num_states.to(self.device), probs, uniforms)
+        self._episode_demo[env_ids] = demo_ids.to(self.device)
+        self._episode_demo_start[env_ids] = indices.to(self.device)
         flat = self._demos.flat_index(demo_ids, indices)
         # The task's own state API: tasks that keep extra state (goals, targets) restore it there.
         self.set_state_dict(self._demos.states_at(flat), env_ids)
@@ -335,12 +376,17 @@ class DemoResetMixin:
         info["start_seed"] = self._episode_start_seed.clone()
         info["fresh_goal"] = self._episode_fresh_goal.clone()
         info["fresh_objects"] = self._episode_fresh_objects.clone()
+        # The demo and its step the episode started from (-1: a normal start), for the per-demo curriculum.
+        info["demo_id"] = self._episode_demo.clone()
+        info["demo_start"] = self._episode_demo_start.clone()
         return info
 
     def _load_scene(self, options: dict):
         super()._load_scene(options)
         self._episode_stage = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._episode_start_seed = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
+        self._episode_demo = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
+        self._episode_demo_start = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
         self._next_start_seeds = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
         self._pending_demo_obs = None
         self._episode_fresh_goal = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)

@@ -47,7 +47,9 @@ class EpisodeTracker:
                  widen_spawn: Optional[tuple[float, float]] = None):
         self.envs = envs
         self.controller = controller
-        self.c_max = c_max
+        # RFCL's per-demo reverse curriculum stands in for the controller (aced_maniskill.per_demo_curriculum).
+        self.per_demo = getattr(controller, "per_demo", False)
+        self.c_max = controller.c_max if self.per_demo else c_max
         self.episode_return = torch.zeros(envs.num_envs)
         self._period = defaultdict(lambda: [0, 0.0, 0.0])  # stage -> [episodes, successes, return sum]
         self.forward, self.forward_start = forward, forward_start
@@ -123,6 +125,7 @@ class EpisodeTracker:
         after a resume) from the envs' restored RNG streams."""
         if self.controller is not None:
             self.envs.set_stages(self.controller.first_stages())
+        self._push_frontier()
         if self.widen_spawn is not None and not self.spawn_pending:  # a resumed run widened before
             self.envs.set_cube_spawn_half_size(self.widen_spawn[0])
         if seed is None:  # a resumed run's envs start fresh episodes: from pool seeds where due
@@ -138,6 +141,10 @@ class EpisodeTracker:
         if self.controller is not None:
             self.envs.set_stages(self.controller.env_stages())
 
+    def _push_frontier(self) -> None:
+        if self.per_demo:
+            self.envs.set_demo_frontier(self.controller.frontier.copy(), self.controller.probs())
+
     def observe(self, step: VecStep) -> None:
         """Count one vector-env step; credit the episodes that ended in it."""
         self.episode_return += step.reward.cpu()
@@ -151,12 +158,18 @@ class EpisodeTracker:
         returns = self.episode_return.numpy()
         start_seeds = (step.episode_start_seed.cpu().numpy()
                        if self.forward is not None and step.episode_start_seed is not None else None)
+        if self.per_demo:
+            demo_ids, demo_starts = step.episode_demo.cpu().numpy(), step.episode_demo_start.cpu().numpy()
+        moved = False
         for env in finished:
             stage = int(stages[env]) if stages is not None else NORMAL_STAGE
             ret = float(returns[env])
             if start_seeds is not None and start_seeds[env] >= 0:
                 self.forward.record(int(start_seeds[env]), bool(success[env]))
-            if self.controller is not None:
+            if self.per_demo:
+                if stage != NORMAL_STAGE and demo_ids[env] >= 0:
+                    moved |= self.controller.record_start(demo_ids[env], demo_starts[env], bool(success[env]))
+            elif self.controller is not None:
                 self.controller.record_episode(env, ret, stage)
             period = self._period[stage]
             period[0] += 1
@@ -165,6 +178,8 @@ class EpisodeTracker:
             counts = self.summary["episodes_per_stage"]
             counts[str(stage)] = counts.get(str(stage), 0) + 1
         self.episode_return[done] = 0
+        if moved:  # RFCL moves a demo's frontier as soon as its episodes pass, not at a check
+            self._push_frontier()
         self._push_stages()
         # Their resets used the seeds pushed before; each is due a new one for its next reset.
         self._push_start_seeds(finished)
@@ -229,6 +244,9 @@ class EpisodeTracker:
         if self.controller is None:
             return
         writer.add_scalar("curriculum/switches", len(switches), global_step)
+        if self.per_demo:
+            for key, value in self.controller.stats().items():
+                writer.add_scalar(f"curriculum/{key}", value, global_step)
         for stage, count in self.controller.stage_counts().items():
             writer.add_scalar(f"curriculum/workers_in_stage_{stage}", count, global_step)
         # Stage of each worker, normal drawn as C_max + 1.
@@ -246,7 +264,10 @@ class EpisodeTracker:
             parts.append(f"pool solved {self.summary['forward_curriculum']['solved_fraction']:.0%}")
         if self.widen_spawn is not None and not self.spawn_pending:
             parts.append(f"spawn {self.widen_spawn[0]}")
-        if self.controller is not None:
+        if self.per_demo:
+            stats = self.controller.stats()
+            parts.append(f"demos solved {stats['solved']}/{stats['demos']} ahead {stats['frontier_fraction']:.0%}")
+        elif self.controller is not None:
             counts = self.controller.stage_counts()
             hist = " ".join(f"s{s}:{counts[s]}" for s in range(1, self.c_max + 1) if counts[s])
             parts.append(f"workers {hist + ' ' if hist else ''}normal:{counts[NORMAL_STAGE]}")

@@ -33,6 +33,9 @@ class VecStep:
     terms: dict = field(default_factory=dict)
     # [N] the start seed the finishing episode was given (where done; -1: none), for the forward curriculum
     episode_start_seed: Optional[torch.Tensor] = None
+    # [N] the demo and its step the finishing episode started from (where done; -1: a normal start)
+    episode_demo: Optional[torch.Tensor] = None
+    episode_demo_start: Optional[torch.Tensor] = None
 
 
 def task_terms(info: dict, num_envs: int) -> dict:
@@ -201,6 +204,7 @@ class CpuVectorEnv(_StageCache):
         final_obs = obs.clone()
         stage = torch.full((self.num_envs,), NORMAL_STAGE, dtype=torch.long)
         start_seed = torch.full((self.num_envs,), -1, dtype=torch.long)
+        demo, demo_start = start_seed.clone(), start_seed.clone()
         success = torch.from_numpy(np.asarray(info.get("success", np.zeros(self.num_envs, bool)), dtype=bool))
         terms = task_terms(info, self.num_envs)
         if "final_obs" in info:
@@ -210,6 +214,8 @@ class CpuVectorEnv(_StageCache):
             final_info = info["final_info"]
             stage[done] = torch.from_numpy(final_info["curriculum_stage"][done].astype(np.int64))
             start_seed[done] = torch.from_numpy(final_info["start_seed"][done].astype(np.int64))
+            demo[done] = torch.from_numpy(final_info["demo_id"][done].astype(np.int64))
+            demo_start[done] = torch.from_numpy(final_info["demo_start"][done].astype(np.int64))
             success[done] = torch.from_numpy(final_info["success"][done].astype(bool))
             # A finished env's info is its reset's: its step's terms are in final_info.
             done_mask = torch.from_numpy(np.asarray(done, dtype=bool))
@@ -218,8 +224,10 @@ class CpuVectorEnv(_StageCache):
         elif "curriculum_stage" in info:
             stage = torch.from_numpy(info["curriculum_stage"].astype(np.int64))
             start_seed = torch.from_numpy(info["start_seed"].astype(np.int64))
+            demo = torch.from_numpy(info["demo_id"].astype(np.int64))
+            demo_start = torch.from_numpy(info["demo_start"].astype(np.int64))
         return VecStep(obs, torch.from_numpy(reward).float(), torch.from_numpy(terminated),
-                       torch.from_numpy(truncated), final_obs, stage, success, terms, start_seed)
+                       torch.from_numpy(truncated), final_obs, stage, success, terms, start_seed, demo, demo_start)
 
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.envs.call("load_curriculum_demos", path, num_demos, c_max)
@@ -247,6 +255,10 @@ class CpuVectorEnv(_StageCache):
     def set_next_start_seeds(self, seeds) -> None:
         """Per env, the seed of its next normal reset (-1: ManiSkill's own draw)."""
         self.envs.set_attr("next_start_seeds", [int(s) for s in seeds])
+
+    def set_demo_frontier(self, frontier, probs) -> None:
+        """The per-demo curriculum's frontier and demo probabilities, the same in every worker."""
+        self.envs.call("set_demo_frontier", np.asarray(frontier), np.asarray(probs))
 
     def _disable(self) -> None:
         self.envs.call("disable_curriculum")
@@ -310,7 +322,8 @@ class GpuVectorEnv(_StageCache):
             final_obs, step_info = obs, info
         return VecStep(obs.float(), reward.float(), terminated.bool(), truncated.bool(), final_obs.float(),
                        step_info["curriculum_stage"].long(), step_info["success"].bool(),
-                       task_terms(step_info, self.num_envs), step_info["start_seed"].long())
+                       task_terms(step_info, self.num_envs), step_info["start_seed"].long(),
+                       step_info["demo_id"].long(), step_info["demo_start"].long())
 
     def load_curriculum_demos(self, path: str, num_demos: Optional[int], c_max: int) -> None:
         self.base.load_curriculum_demos(path, num_demos, c_max)
@@ -335,6 +348,9 @@ class GpuVectorEnv(_StageCache):
 
     def set_next_start_seeds(self, seeds) -> None:
         self.base.set_next_start_seeds(torch.as_tensor(np.asarray(seeds), device=self.device))
+
+    def set_demo_frontier(self, frontier, probs) -> None:
+        self.base.set_demo_frontier(frontier, probs)
 
     def _disable(self) -> None:
         self.base.disable_curriculum()

@@ -22,7 +22,6 @@ from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.advantages import compute_gae
 from aced_maniskill.bc import behaviour_cloning, mean_nll
-from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.runs import (
@@ -30,7 +29,8 @@ from aced_maniskill.runs import (
     save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
 )
 from aced_maniskill.config import (
-    check_args, curriculum_workers, forward_curriculum, load_run_demos, spawn_widening, task_defaults, training_spawn,
+    check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum, spawn_widening, task_defaults,
+    training_spawn,
 )
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
@@ -68,6 +68,11 @@ class Args:
     """use the first N demos of the file (default: all)"""
     aced: bool = True
     """ACED curriculum resets from the demos (--no-aced: the task's own initial states only)"""
+    curriculum: Literal["sections", "per-demo"] = "sections"
+    """the reverse curriculum: ACED's sections (Algorithm 2, C_max per demo, W workers) or RFCL's per demo (each
+    demo's start moved back by --reverse-step-size once its last --window episodes from there pass --threshold)"""
+    reverse_step_size: int = 4
+    """per-demo curriculum: env steps a demo's start moves back at a time (RFCL's delta)"""
     c_max: int = 5
     """C_max, the number of sections each demo is divided into"""
     threshold: Optional[float] = None
@@ -352,8 +357,9 @@ def main(args: Args):
     num_iterations = args.total_timesteps // batch_size
     check_period = max(1, round(args.check_every_steps / batch_size))
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    controller = CurriculumController(args.num_envs, args.c_max, args.threshold, check_period, args.window,
-                                      num_workers=args.curriculum_workers) if args.aced else None
+    controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
+                                    args.curriculum_workers, demos.num_states if demos else (),
+                                    args.reverse_step_size) if args.aced else None
     summary = dict(args=asdict(args), algo="ppo", demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
                    goal_thresh=eval_envs.task_attr("goal_thresh"),

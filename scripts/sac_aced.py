@@ -26,9 +26,9 @@ from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.bc import behaviour_cloning
 from aced_maniskill.config import (
-    check_args, curriculum_workers, forward_curriculum, load_run_demos, spawn_widening, task_defaults, training_spawn,
+    check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum, spawn_widening, task_defaults,
+    training_spawn,
 )
-from aced_maniskill.curriculum import CurriculumController
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.goals import (GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_fresh_objects,
@@ -75,6 +75,11 @@ class Args:
     """use the first N demos of the file (default: all)"""
     aced: bool = True
     """ACED curriculum resets from the demos (--no-aced: the task's own initial states only)"""
+    curriculum: Literal["sections", "per-demo"] = "sections"
+    """the reverse curriculum: ACED's sections (Algorithm 2, C_max per demo, W workers) or RFCL's per demo (each
+    demo's start moved back by --reverse-step-size once its last --window episodes from there pass --threshold)"""
+    reverse_step_size: int = 4
+    """per-demo curriculum: env steps a demo's start moves back at a time (RFCL's delta)"""
     c_max: int = 5
     """C_max, the number of sections each demo is divided into"""
     threshold: Optional[float] = None
@@ -565,8 +570,9 @@ def main(args: Args):
     iteration_steps = max(args.num_envs, args.steps_per_iteration // args.num_envs * args.num_envs)
     num_iterations = args.total_timesteps // iteration_steps
     check_period = max(1, round(args.check_every_steps / iteration_steps))
-    controller = CurriculumController(args.num_envs, args.c_max, args.threshold, check_period, args.window,
-                                      num_workers=args.curriculum_workers) if args.aced else None
+    controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
+                                    args.curriculum_workers, demos.num_states if demos else (),
+                                    args.reverse_step_size) if args.aced else None
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device)
     # The fixed part of every batch: the demo transitions, joined by the curriculum's with --keep-curriculum-replay.
     offline_rb = None
