@@ -12,6 +12,7 @@ from aced_maniskill.demos import DemoSet, load_demos
 from aced_maniskill.errors import UsageError, flag
 from aced_maniskill.forward_curriculum import ForwardCurriculum, pool_seeds
 from aced_maniskill.per_demo_curriculum import PerDemoCurriculum
+from aced_maniskill.reverse_curriculum import BrownianCurriculum
 
 # The paper's per-task settings (Appendix A): PPO clip, Adam lr, gradient clipping, threshold phi.
 TASK_DEFAULTS = {
@@ -70,6 +71,18 @@ def check_args(args) -> None:
     if getattr(args, "reverse_step_size", 1) < 1:
         raise UsageError(f"--reverse-step-size moves a demo's start back by that many steps: it must be at least 1, "
                          f"got {args.reverse_step_size}")
+    if curriculum == "brownian":
+        horizon, r_min, r_max = getattr(args, "brownian_horizon", 5), getattr(args, "r_min", 0.1), getattr(args, "r_max", 0.9)
+        if horizon < 1:
+            raise UsageError(f"--brownian-horizon is T_B, the random actions of each Brownian rollout: at least 1, got {horizon}")
+        if not 0 <= r_min < r_max <= 1:
+            raise UsageError(f"--r-min and --r-max bound the good starts' success rates: need 0 <= R_min < R_max <= 1, "
+                             f"got {r_min} and {r_max}")
+        for name in ("brownian_new", "brownian_round_steps"):
+            if getattr(args, name) < 1:
+                raise UsageError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+        if getattr(args, "brownian_old") < 0:
+            raise UsageError(f"--brownian-old must be 0 or more, got {args.brownian_old}")
     if curriculum != "sections" and not args.aced:
         raise UsageError(f"--curriculum {curriculum} is a reverse curriculum over the demos: drop --no-aced")
     if args.threshold is not None and not 0 < args.threshold <= 1:
@@ -96,10 +109,14 @@ def check_args(args) -> None:
 
 
 def reverse_curriculum(curriculum: str, num_envs: int, c_max: int, threshold: float, check_period: int, window: int,
-                       num_workers: int, demo_num_states, step_size: int):
-    """The run's reverse curriculum: ACED's sections (Algorithm 1, W workers) or RFCL's per-demo frontiers."""
+                       num_workers: int, demos: Optional[DemoSet], step_size: int, brownian: Optional[dict] = None):
+    """The run's reverse curriculum: ACED's sections (Algorithm 1, W workers), RFCL's per-demo frontiers, or
+    reverse curriculum generation from the demos' final states (`brownian`: its settings, and `expand`)."""
     if curriculum == "per-demo":
-        return PerDemoCurriculum([int(n) for n in demo_num_states], num_envs, step_size, window, threshold)
+        return PerDemoCurriculum([int(n) for n in demos.num_states], num_envs, step_size, window, threshold)
+    if curriculum == "brownian":
+        goals = demos.states_at(demos.offsets + demos.num_states - 1)
+        return BrownianCurriculum(goals, num_envs, **brownian)
     return CurriculumController(num_envs, c_max, threshold, check_period, window, num_workers=num_workers)
 
 

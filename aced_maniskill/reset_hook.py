@@ -34,6 +34,7 @@ class DemoResetMixin:
 
     _demos: Optional[DemoSet] = None
     _frontier = None
+    _start_states = None  # reverse curriculum generation's start set (aced_maniskill.reverse_curriculum)
 
     def load_curriculum_demos(
         self, path: str, num_demos: Optional[int] = None, c_max: int = 5, traj_ids: Optional[Sequence[int]] = None,
@@ -64,6 +65,7 @@ class DemoResetMixin:
         self._c_max = c_max
         self._stages = torch.ones(self.num_envs, dtype=torch.long, device=self.device)
         self._frontier = None  # ACED's sections until a per-demo frontier is pushed
+        self._start_states = None
 
     def set_demo_frontier(self, frontier, probs) -> None:
         """Per demo, the start step of its reverse curriculum and the chance a reset picks it (RFCL's per-demo
@@ -83,6 +85,17 @@ class DemoResetMixin:
         if bool(((frontier < 0) | (frontier >= self._demos.num_states.to(self.device))).any()):
             raise ValueError("a demo's frontier must be one of its states")
         self._frontier = (frontier, probs)
+
+    def set_start_states(self, states: Optional[dict]) -> None:
+        """A set of full simulation states (reverse curriculum generation's starts): envs in a curriculum stage
+        then start from one of them, drawn uniformly from each env's episode RNG. None goes back to the demos."""
+        if self._demos is None:
+            raise RuntimeError("load demos with load_curriculum_demos(...) before setting start states")
+        if states is not None:
+            check_state_layout(DemoSet(self._demos.env_id, None, None, [], None, None, states, None, None),
+                               self.get_state_dict(), source="the start states")
+            states = _to_device(states, self.device)
+        self._start_states = states
 
     @property
     def demo_frontier(self):
@@ -212,6 +225,19 @@ class DemoResetMixin:
         if len(env_ids) == 0:
             return
         uniforms = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (2,))
+        if self._start_states is not None:
+            from aced_maniskill.reverse_curriculum import BROWNIAN_DEMO, state_count
+
+            picks = torch.as_tensor(uniforms[:, 0], dtype=torch.float64) * state_count(self._start_states)
+            picks = picks.long().clamp(max=state_count(self._start_states) - 1).to(self.device)
+            self.set_state_dict(tree.slice(self._start_states, picks), env_ids)
+            if hasattr(self, "_contacts_stale"):
+                self._contacts_stale[env_ids] = True
+            self._episode_stage[env_ids] = stages
+            self._episode_demo[env_ids] = BROWNIAN_DEMO
+            self._episode_demo_start[env_ids] = picks
+            self.last_demo_starts = (env_ids, torch.full_like(picks, BROWNIAN_DEMO), picks)
+            return
         if self._frontier is None:
             uniforms = torch.as_tensor(uniforms, dtype=torch.float32).reshape(len(env_ids), 2)
             demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max, uniforms)
@@ -392,6 +418,12 @@ class DemoResetMixin:
         self._episode_fresh_goal = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._episode_fresh_objects = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._pending_own_obs = None
+
+
+def _to_device(states, device):
+    if isinstance(states, dict):
+        return {k: _to_device(v, device) for k, v in states.items()}
+    return torch.as_tensor(states, device=device)
 
 
 def with_demo_resets(task_cls: type, *mixins: type) -> type:

@@ -10,6 +10,7 @@ import torch
 
 from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
 from aced_maniskill.forward_curriculum import ForwardCurriculum, seed_scores
+from aced_maniskill.reverse_curriculum import BROWNIAN_DEMO
 from aced_maniskill.runs import TRAIN_EVAL_SEED_OFFSET
 from aced_maniskill.vector_envs import VecStep, evaluate
 
@@ -49,7 +50,9 @@ class EpisodeTracker:
         self.controller = controller
         # RFCL's per-demo reverse curriculum stands in for the controller (aced_maniskill.per_demo_curriculum).
         self.per_demo = getattr(controller, "per_demo", False)
-        self.c_max = controller.c_max if self.per_demo else c_max
+        # Reverse curriculum generation's start set does too (aced_maniskill.reverse_curriculum).
+        self.brownian = getattr(controller, "brownian", False)
+        self.c_max = controller.c_max if self.per_demo or self.brownian else c_max
         self.episode_return = torch.zeros(envs.num_envs)
         self._period = defaultdict(lambda: [0, 0.0, 0.0])  # stage -> [episodes, successes, return sum]
         self.forward, self.forward_start = forward, forward_start
@@ -144,6 +147,11 @@ class EpisodeTracker:
     def _push_frontier(self) -> None:
         if self.per_demo:
             self.envs.set_demo_frontier(self.controller.frontier.copy(), self.controller.probs())
+        if self.brownian:
+            if self.controller.starts is None:
+                self.controller.begin_round(0)
+            if self.controller.take_new_round():
+                self.envs.set_start_states(self.controller.starts)
 
     def observe(self, step: VecStep) -> None:
         """Count one vector-env step; credit the episodes that ended in it."""
@@ -158,7 +166,7 @@ class EpisodeTracker:
         returns = self.episode_return.numpy()
         start_seeds = (step.episode_start_seed.cpu().numpy()
                        if self.forward is not None and step.episode_start_seed is not None else None)
-        if self.per_demo:
+        if self.per_demo or self.brownian:
             demo_ids, demo_starts = step.episode_demo.cpu().numpy(), step.episode_demo_start.cpu().numpy()
         moved = False
         for env in finished:
@@ -169,6 +177,9 @@ class EpisodeTracker:
             if self.per_demo:
                 if stage != NORMAL_STAGE and demo_ids[env] >= 0:
                     moved |= self.controller.record_start(demo_ids[env], demo_starts[env], bool(success[env]))
+            elif self.brownian:
+                if demo_ids[env] == BROWNIAN_DEMO:
+                    self.controller.record_start(demo_starts[env], bool(success[env]))
             elif self.controller is not None:
                 self.controller.record_episode(env, ret, stage)
             period = self._period[stage]
@@ -187,6 +198,13 @@ class EpisodeTracker:
     def end_iteration(self, global_step: int, seconds: float) -> list[tuple[int, int, int]]:
         """Algorithm 1, lines 9-15: the controller's check; switches go to the envs and the summary."""
         switches = []
+        if self.brownian:
+            entry = self.controller.step_round(global_step)
+            if entry is not None:
+                self.summary.setdefault("reverse_curriculum", []).append(entry)
+                print(f"reverse curriculum round {entry['round']}: {entry['good']} of {entry['starts']} starts good "
+                      f"(success {entry['success_rate']:.0%}), {entry['old_pool']} good so far", flush=True)
+            self._push_frontier()
         if self.controller is not None:
             switches = self.controller.end_iteration()
             if switches:
@@ -244,7 +262,7 @@ class EpisodeTracker:
         if self.controller is None:
             return
         writer.add_scalar("curriculum/switches", len(switches), global_step)
-        if self.per_demo:
+        if self.per_demo or self.brownian:
             for key, value in self.controller.stats().items():
                 writer.add_scalar(f"curriculum/{key}", value, global_step)
         for stage, count in self.controller.stage_counts().items():
@@ -267,6 +285,9 @@ class EpisodeTracker:
         if self.per_demo:
             stats = self.controller.stats()
             parts.append(f"demos solved {stats['solved']}/{stats['demos']} ahead {stats['frontier_fraction']:.0%}")
+        elif self.brownian:
+            stats = self.controller.stats()
+            parts.append(f"round {stats['round']} good starts {stats['good']} pool {stats['old_pool']}")
         elif self.controller is not None:
             counts = self.controller.stage_counts()
             hist = " ".join(f"s{s}:{counts[s]}" for s in range(1, self.c_max + 1) if counts[s])

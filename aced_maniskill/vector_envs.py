@@ -260,6 +260,10 @@ class CpuVectorEnv(_StageCache):
         """The per-demo curriculum's frontier and demo probabilities, the same in every worker."""
         self.envs.call("set_demo_frontier", np.asarray(frontier), np.asarray(probs))
 
+    def set_start_states(self, states) -> None:
+        """Reverse curriculum generation's start set, the same in every worker."""
+        self.envs.call("set_start_states", states)
+
     def _disable(self) -> None:
         self.envs.call("disable_curriculum")
 
@@ -351,6 +355,9 @@ class GpuVectorEnv(_StageCache):
 
     def set_demo_frontier(self, frontier, probs) -> None:
         self.base.set_demo_frontier(frontier, probs)
+
+    def set_start_states(self, states) -> None:
+        self.base.set_start_states(states)
 
     def _disable(self) -> None:
         self.base.disable_curriculum()

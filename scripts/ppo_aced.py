@@ -24,6 +24,7 @@ from aced_maniskill.advantages import compute_gae
 from aced_maniskill.bc import behaviour_cloning, mean_nll
 from aced_maniskill.errors import run_cli
 from aced_maniskill.normalization import ObsNormalizer
+from aced_maniskill.reverse_curriculum import make_expander
 from aced_maniskill.runs import (
     StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
     save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
@@ -68,11 +69,26 @@ class Args:
     """use the first N demos of the file (default: all)"""
     aced: bool = True
     """ACED curriculum resets from the demos (--no-aced: the task's own initial states only)"""
-    curriculum: Literal["sections", "per-demo"] = "sections"
-    """the reverse curriculum: ACED's sections (Algorithm 2, C_max per demo, W workers) or RFCL's per demo (each
-    demo's start moved back by --reverse-step-size once its last --window episodes from there pass --threshold)"""
+    curriculum: Literal["sections", "per-demo", "brownian"] = "sections"
+    """the reverse curriculum: ACED's sections (Algorithm 2, C_max per demo, W workers); RFCL's per demo (each
+    demo's start moved back by --reverse-step-size once its last --window episodes from there pass --threshold);
+    or brownian, reverse curriculum generation (Florensa et al. 2017) grown from the demos' final states"""
     reverse_step_size: int = 4
     """per-demo curriculum: env steps a demo's start moves back at a time (RFCL's delta)"""
+    brownian_new: int = 1000
+    """brownian: new starts per round, from random-action rollouts of the good starts (the paper's 1000)"""
+    brownian_old: int = 200
+    """brownian: good starts of earlier rounds added to each round's (the paper's 200)"""
+    brownian_horizon: int = 5
+    """brownian: T_B, random actions per rollout (the paper's 5)"""
+    brownian_noise: float = 1.0
+    """brownian: std of the rollouts' Gaussian actions (normalised actions, clipped to [-1, 1])"""
+    r_min: float = 0.1
+    """brownian: a good start's lowest success rate in its round (Florensa's R_min)"""
+    r_max: float = 0.9
+    """brownian: a good start's highest success rate in its round (Florensa's R_max)"""
+    brownian_round_steps: int = 10_000
+    """brownian: env steps of training per round of starts"""
     c_max: int = 5
     """C_max, the number of sections each demo is divided into"""
     threshold: Optional[float] = None
@@ -357,9 +373,14 @@ def main(args: Args):
     num_iterations = args.total_timesteps // batch_size
     check_period = max(1, round(args.check_every_steps / batch_size))
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    brownian = None
+    if args.curriculum == "brownian":  # its random-action rollouts run on an env of their own
+        expand = make_expander(args.env_id, args.sim_backend, env_kwargs(args.control_mode, goal_thresh=args.goal_thresh),
+                               args.brownian_horizon, args.brownian_noise, seed=args.seed + 4241)
+        brownian = dict(expand=expand, num_new=args.brownian_new, num_old=args.brownian_old, r_min=args.r_min,
+                        r_max=args.r_max, round_steps=args.brownian_round_steps, seed=args.seed + 4243)
     controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
-                                    args.curriculum_workers, demos.num_states if demos else (),
-                                    args.reverse_step_size) if args.aced else None
+                                    args.curriculum_workers, demos, args.reverse_step_size, brownian) if args.aced else None
     summary = dict(args=asdict(args), algo="ppo", demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
                    goal_thresh=eval_envs.task_attr("goal_thresh"),
