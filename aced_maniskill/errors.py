@@ -24,11 +24,12 @@ def run_cli(main: Callable[[T], object], args_type: type[T]) -> None:
     from aced_maniskill.demos import DemoError  # the loader's own error type
     from aced_maniskill.runs import parse_cli
 
-    args = parse_cli(args_type)
+    args = None
     try:
+        args = parse_cli(args_type)  # a preset's refusals are usage errors too
         main(args)
     except (UsageError, DemoError) as e:
-        if os.environ.get("ACED_DEBUG") == "1" or getattr(args, "debug", False):
+        if os.environ.get("ACED_DEBUG") == "1" or getattr(args, "debug", False) or "--debug" in sys.argv:
             raise
         print(f"error: {e}", file=sys.stderr, flush=True)
         sys.exit(2)

@@ -2,6 +2,7 @@
 atomic checkpoints with every RNG, resuming with the settings in force, the convergence
 criterion, the summary file, and stopping cleanly on Ctrl-C / SIGTERM."""
 
+import dataclasses
 import json
 import os
 import random
@@ -104,6 +105,18 @@ def parse_cli(args_type: type, argv: Optional[list] = None):
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     cli = tyro.cli(args_type, args=argv)
     fresh = _fresh_fields(cli)
+    preset = getattr(cli, "preset", None)
+    if preset is not None:
+        if fresh is not None:
+            raise UsageError(f"--preset {preset} sets a new run's flags; a resumed run or an evaluation keeps its "
+                             "checkpoint's: drop --preset")
+        chosen = args_type.presets[preset]
+        # The preset's values become the defaults, so any flag on the command line wins over them.
+        cli = tyro.cli(args_type, args=argv, default=dataclasses.replace(args_type(), **chosen.settings))
+        if chosen.env_ids is not None and cli.env_id not in chosen.env_ids:
+            raise UsageError(f"--preset {preset} was measured on {', '.join(chosen.env_ids)}, not {cli.env_id}: "
+                             f"choose another preset or drop it")
+        return cli
     if fresh is None:
         return cli
     try:  # a missing or broken checkpoint is refused by name later, in settings_from_checkpoint

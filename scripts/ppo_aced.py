@@ -11,10 +11,11 @@ import json
 import random
 import time
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
 import torch
+import tyro
 from torch import nn
 from torch.distributions.normal import Normal
 from torch.nn import functional as F
@@ -24,6 +25,7 @@ from aced_maniskill.advantages import compute_gae
 from aced_maniskill.bc import behaviour_cloning, mean_nll
 from aced_maniskill.errors import run_cli
 from aced_maniskill.normalization import ObsNormalizer
+from aced_maniskill.presets import PPO_PRESETS, describe, record as preset_record
 from aced_maniskill.reverse_curriculum import make_expander
 from aced_maniskill.runs import (
     StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
@@ -39,6 +41,7 @@ from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stage
 
 @dataclass
 class Args:
+    preset: Annotated[Optional[Literal[tuple(PPO_PRESETS)]], tyro.conf.arg(help=describe(PPO_PRESETS))] = None
     env_id: str = "PickCubeBinary-v1"
     """task id (PickCubeBinary-v1 or StackCubeBinary-v1)"""
     exp_name: str = "ppo_aced"
@@ -197,6 +200,9 @@ class Args:
     """end training at convergence (see summary.json's steps_to_convergence), then run the final evaluation"""
     debug: bool = False
     """show Python tracebacks for usage errors"""
+
+
+Args.presets = PPO_PRESETS  # --preset NAME (runs.parse_cli)
 
 
 def resolve_defaults(args: Args) -> Args:
@@ -381,7 +387,8 @@ def main(args: Args):
                         r_max=args.r_max, round_steps=args.brownian_round_steps, seed=args.seed + 4243)
     controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
                                     args.curriculum_workers, demos, args.reverse_step_size, brownian) if args.aced else None
-    summary = dict(args=asdict(args), algo="ppo", demo_path=str(demo_path) if demos else None,
+    summary = dict(args=asdict(args), preset=preset_record(Args.presets, args.preset),
+                   algo="ppo", demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
                    goal_thresh=eval_envs.task_attr("goal_thresh"),
                    evals=[], bc=None)

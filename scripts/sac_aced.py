@@ -16,10 +16,11 @@ import json
 import random
 import time
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
 import torch
+import tyro
 from torch import nn
 from torch.nn import functional as F
 from torch.utils.tensorboard import SummaryWriter
@@ -31,6 +32,7 @@ from aced_maniskill.config import (
 )
 from aced_maniskill.errors import UsageError, run_cli
 from aced_maniskill.normalization import ObsNormalizer
+from aced_maniskill.presets import SAC_PRESETS, describe, record as preset_record
 from aced_maniskill.reverse_curriculum import make_expander
 from aced_maniskill.goals import (GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_fresh_objects,
                                   require_goal_spec)
@@ -45,6 +47,7 @@ from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stage
 
 @dataclass
 class Args:
+    preset: Annotated[Optional[Literal[tuple(SAC_PRESETS)]], tyro.conf.arg(help=describe(SAC_PRESETS))] = None
     env_id: str = "PickCubeBinary-v1"
     """task id (PickCubeBinary-v1 or StackCubeBinary-v1)"""
     algo: Literal["sac", "ddpg"] = "sac"
@@ -233,6 +236,9 @@ class Args:
     """end training at convergence (summary.json's steps_to_convergence), then run the final evaluation"""
     debug: bool = False
     """show Python tracebacks for usage errors"""
+
+
+Args.presets = SAC_PRESETS  # --preset NAME (runs.parse_cli)
 
 
 ALGO_DEFAULTS = {
@@ -604,7 +610,8 @@ def main(args: Args):
     if args.her_ratio:
         layout = GoalLayout(goal_spec(args.env_id), eval_envs.obs_columns(), eval_envs.task_attr("goal_thresh"))
         relabel = HindsightRelabeller(layout.per_object() if args.her_goals == "per-object" else layout, args.her_ratio)
-    summary = dict(args=asdict(args), algo=args.algo, demo_path=str(demo_path) if demos else None,
+    summary = dict(args=asdict(args), preset=preset_record(Args.presets, args.preset),
+                   algo=args.algo, demo_path=str(demo_path) if demos else None,
                    num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
                    goal_thresh=eval_envs.task_attr("goal_thresh"),
                    demo_transitions=len(offline_rb) if offline_rb else 0, evals=[], bc=None, kept_replay=None)

@@ -94,9 +94,9 @@ def train(name, *argv) -> str:
     """`python scripts/<name>.py ARGV` in this process (no interpreter start or torch and ManiSkill
     imports per run); returns what it printed. Usage errors raise instead of exiting with 2. The trainers
     run on the CPU sim unless ARGV names a backend: their `auto` would turn every smoke run into a GPU one
-    on a machine with CUDA."""
+    on a machine with CUDA (a resume or an evaluation takes its checkpoint's)."""
     argv = list(argv)
-    if name in ("ppo_aced", "sac_aced") and "--sim-backend" not in argv:
+    if name in ("ppo_aced", "sac_aced") and not {"--sim-backend", "--resume", "--checkpoint"} & set(map(str, argv)):
         argv += ["--sim-backend", "cpu"]
     out = io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
