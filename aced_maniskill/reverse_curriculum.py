@@ -65,7 +65,7 @@ def brownian_rollouts(env, starts: dict, num_new: int, horizon: int, noise: floa
     count = 0
     while count < num_new:
         chosen = rng.integers(0, num_starts, b)
-        env.set_state_dict(tree.slice(starts, torch.as_tensor(chosen, device=_device_of(starts))))
+        env.set_state_dict(_on(tree.slice(starts, torch.as_tensor(chosen, device=_device_of(starts))), device))
         env.agent.controller.reset()  # controller targets from the set state, as a reset sets them
         taken = torch.zeros((b, horizon, a_dim), device=device)
         for k in range(horizon):
@@ -219,6 +219,12 @@ def make_expander(env_id: str, sim_backend: str, kwargs: dict, horizon: int, noi
 
     expand.env = env
     return expand
+
+
+def _on(states, device):
+    if isinstance(states, dict):
+        return {k: _on(v, device) for k, v in states.items()}
+    return states.to(device)
 
 
 def _clone(states):

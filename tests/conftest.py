@@ -144,7 +144,8 @@ FILE_SECONDS = {
     "test_tasks.py": 56, "test_ppo.py": 51, "test_fresh_goals.py": 50, "test_fresh_objects.py": 45, "test_signals.py": 45, "test_kept_replay.py": 50,
     "test_forward_curriculum.py": 37, "test_ppo_curriculum.py": 36, "test_goals.py": 80, "test_any_task.py": 33,
     "test_demos.py": 32, "test_reset_hook.py": 28, "test_train_spawn.py": 30, "test_updates.py": 10,
-    "test_vector_envs.py": 8, "test_gpu_runs.py": 0,
+    "test_vector_envs.py": 8, "test_gpu_runs.py": 0, "test_per_demo_curriculum.py": 45, "test_presets.py": 40,
+    "test_reverse_curriculum.py": 20, "test_device_check.py": 13,
 }
 
 
