@@ -53,15 +53,16 @@ class Args:
     """folder of the report; a part run again replaces its entry, the others stay"""
     pick_demos: str = "demos/PickCubeBinary-v1/expert_100.h5"
     stack_demos: str = "demos/StackCubeBinary-v1/expert_20.h5"
-    tests_seconds: int = 150
+    tests_seconds: int = 90
     """time limit of the CUDA tests"""
-    ppo_seconds: int = 150
-    """training time of ppo_pick (then a 100-episode evaluation)"""
-    sac_seconds: int = 100
-    stack_seconds: int = 50
+    ppo_seconds: int = 75
+    """training time of ppo_pick (then a 100-episode evaluation, in this process)"""
+    sac_seconds: int = 50
+    stack_seconds: int = 30
+    """training time of ppo_stack (no evaluation: it checks the run and its curriculum)"""
     env_sizes: tuple[int, ...] = (1024, 4096)
     """env counts of the throughput part"""
-    steps: int = 100
+    steps: int = 50
     """timed vector-env steps per throughput setting (after 10 untimed ones)"""
 
 
@@ -121,14 +122,9 @@ def part_cuda_tests(args: Args) -> dict:
                 tail=output[-3000:] if rc != 0 else output[-400:])
 
 
-def _flat_obs(env, obs):
-    return obs.detach().float().cpu()
-
-
 def part_parity(args: Args) -> dict:
     """The same seeds and stages on the CPU and the GPU sim: the starts' observations, and the demos' states."""
     import gymnasium as gym
-    import numpy as np
     import torch
 
     import aced_maniskill  # noqa: F401
@@ -202,45 +198,10 @@ def _replay_on_gpu(env_id: str, path: str, num: int) -> dict:
     return dict(demos=num, success_fraction=float(success.float().mean()), cpu_success_fraction=1.0)
 
 
-def _env_steps_per_second(env_id: str, num_envs: int, mode: str, path: str, steps: int) -> float:
-    import gymnasium as gym
-    import numpy as np
+def _timed(step, num_envs: int, steps: int) -> float:
+    """Env steps/s of `step(actions)` with random actions, after 10 untimed steps."""
     import torch
 
-    from aced_maniskill.curriculum import CurriculumController
-    from aced_maniskill.forward_curriculum import ForwardCurriculum
-    from aced_maniskill.reset_hook import demo_reset_spec
-    from aced_maniskill.training import EpisodeTracker
-    from aced_maniskill.vector_envs import GpuVectorEnv, env_kwargs
-
-    if mode == "plain":  # ManiSkill's own registration, no hook
-        from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-        raw = ManiSkillVectorEnv(gym.make(env_id, obs_mode="state", num_envs=num_envs, sim_backend="gpu",
-                                          render_backend="none", control_mode="pd_ee_delta_pos"), num_envs)
-        step = lambda a: raw.step(a)  # noqa: E731
-        raw.reset(seed=0)
-        close = raw.close
-    else:
-        envs = GpuVectorEnv(env_id, num_envs, 0, env_kwargs("pd_ee_delta_pos"))
-        summary = dict(evals=[])
-        controller = forward = None
-        if mode in ("curriculum", "forward"):
-            envs.load_curriculum_demos(path, 5, 5)
-            controller = CurriculumController(num_envs, 5, 0.9, 10**9, 3)
-            if mode == "forward":
-                controller.stages[:] = 0  # every worker done: normal resets from the pool
-                forward = ForwardCurriculum(range(1000), seed=0)
-            else:  # a mixed batch of every stage and normal resets
-                controller.stages[:] = np.arange(num_envs) % 6
-        tracker = EpisodeTracker(envs, controller, 5, summary, forward, "all_normal")
-        tracker.reset(seed=0)
-
-        def step(a):
-            out = envs.step(a)
-            tracker.observe(out)
-            return out
-        close = envs.close
     action = lambda: torch.rand(num_envs, 4, device="cuda") * 2 - 1  # noqa: E731
     for _ in range(10):
         step(action())
@@ -249,8 +210,50 @@ def _env_steps_per_second(env_id: str, num_envs: int, mode: str, path: str, step
     for _ in range(steps):
         step(action())
     torch.cuda.synchronize()
-    rate = steps * num_envs / (time.perf_counter() - t0)
-    close()
+    return steps * num_envs / (time.perf_counter() - t0)
+
+
+def _modes_per_second(env_id: str, num_envs: int, path: Optional[str], steps: int) -> dict:
+    """One GPU vector env (a scene of thousands of envs takes a while to build), timed with the hook off, then with
+    the curriculum on (a mixed batch of every stage and normal resets), then with the forward curriculum drawing
+    every normal reset's start seed (every worker done)."""
+    import numpy as np
+
+    from aced_maniskill.curriculum import CurriculumController
+    from aced_maniskill.forward_curriculum import ForwardCurriculum
+    from aced_maniskill.training import EpisodeTracker
+    from aced_maniskill.vector_envs import GpuVectorEnv, env_kwargs
+
+    envs = GpuVectorEnv(env_id, num_envs, 0, env_kwargs("pd_ee_delta_pos"))
+    rates = {}
+    for mode in ("off",) + (("curriculum", "forward") if path else ()):
+        controller = forward = None
+        if mode != "off":
+            if mode == "curriculum":
+                envs.load_curriculum_demos(path, 5, 5)
+            controller = CurriculumController(num_envs, 5, 0.9, 10**9, 3)  # no check in the timed steps
+            controller.stages[:] = np.arange(num_envs) % 6 if mode == "curriculum" else 0
+            forward = ForwardCurriculum(range(1000), seed=0) if mode == "forward" else None
+        tracker = EpisodeTracker(envs, controller, 5, dict(evals=[]), forward, "all_normal")
+        tracker.reset(seed=0)
+
+        def step(a):
+            tracker.observe(envs.step(a))
+        rates[mode] = _timed(step, num_envs, steps)
+    envs.close()
+    return rates
+
+
+def _plain_per_second(env_id: str, num_envs: int, steps: int) -> float:
+    """ManiSkill's own registration of the task, without the hook."""
+    import gymnasium as gym
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    raw = ManiSkillVectorEnv(gym.make(env_id, obs_mode="state", num_envs=num_envs, sim_backend="gpu",
+                                      render_backend="none", control_mode="pd_ee_delta_pos"), num_envs)
+    raw.reset(seed=0)
+    rate = _timed(raw.step, num_envs, steps)
+    raw.close()
     return rate
 
 
@@ -260,14 +263,14 @@ def part_throughput(args: Args) -> dict:
     out = {}
     for env_id, path in (("PickCubeBinary-v1", args.pick_demos), ("StackCubeBinary-v1", args.stack_demos)):
         for n in args.env_sizes:
-            rates = {mode: _env_steps_per_second(env_id, n, mode, path, args.steps) for mode in ("off", "curriculum", "forward")}
+            rates = _modes_per_second(env_id, n, path, args.steps)
             out[f"{env_id}@{n}"] = dict(env_steps_per_s={k: round(v) for k, v in rates.items()},
                                         ratio_to_off={k: round(v / rates["off"], 3) for k, v in rates.items()})
             log(f"throughput {env_id} {n} envs: {out[f'{env_id}@{n}']}")
     # ManiSkill's own PickCube-v1 draws with torch.rand: the hook initialises it env by env (per-env seeds).
     n = args.env_sizes[0]
-    plain = _env_steps_per_second("PickCube-v1", n, "plain", "", args.steps)
-    hooked = _env_steps_per_second("PickCube-v1", n, "off", "", args.steps)
+    plain = _plain_per_second("PickCube-v1", n, args.steps)
+    hooked = _modes_per_second("PickCube-v1", n, None, args.steps)["off"]
     out[f"PickCube-v1@{n}"] = dict(env_steps_per_s=dict(plain=round(plain), hooked=round(hooked)),
                                    ratio_hooked_to_plain=round(hooked / plain, 3))
     return out
@@ -293,17 +296,22 @@ def training_commands(args: Args, out: Path) -> dict:
 
 def check_commands_parse(commands: dict) -> None:
     """Each training command is a valid command line of its trainer (a renamed flag fails here, not on the GPU)."""
-    import importlib.util
-
     from aced_maniskill.runs import parse_cli
 
     for name, (script, argv, _) in commands.items():
-        module = sys.modules.get(script)
-        if module is None:
-            spec = importlib.util.spec_from_file_location(script, ROOT / "scripts" / f"{script}.py")
-            module = sys.modules[script] = importlib.util.module_from_spec(spec)  # tyro's errors read its source
-            spec.loader.exec_module(module)
-        parse_cli(module.Args, list(argv))
+        parse_cli(_trainer(script).Args, list(argv))
+
+
+def _trainer(script: str):
+    """scripts/<script>.py as a module, loaded once."""
+    import importlib.util
+
+    module = sys.modules.get(script)
+    if module is None:
+        spec = importlib.util.spec_from_file_location(script, ROOT / "scripts" / f"{script}.py")
+        module = sys.modules[script] = importlib.util.module_from_spec(spec)  # tyro's errors read its source
+        spec.loader.exec_module(module)
+    return module
 
 
 def part_training(args: Args, name: str, out: Path) -> dict:
@@ -329,18 +337,18 @@ def part_training(args: Args, name: str, out: Path) -> dict:
                   bc=summary.get("bc") and {k: summary["bc"][k] for k in ("success_rate", "best_epoch") if k in summary["bc"]})
     sps = re.findall(r"SPS (\d+)", logfile.read_text())
     result["sps_last"] = int(sps[-1]) if sps else None
-    if (run_dir / "checkpoint.pt").is_file():
-        ev = subprocess.run([sys.executable, str(ROOT / "scripts" / f"{script}.py"), "--checkpoint",
-                             str(run_dir / "checkpoint.pt"), "--evaluate", "--final-eval-episodes", "100",
-                             "--runs-dir", str(out / "runs"), "--run-name", run_dir.name + "_eval"],
-                            cwd=ROOT, capture_output=True, text=True, timeout=300)
-        eval_file = out / "runs" / (run_dir.name + "_eval") / "eval.json"
-        if eval_file.is_file():
-            ev_result = json.loads(eval_file.read_text())
-            result["unseen_success_100"] = ev_result["success_rate"]
-            result["eval_global_step"] = ev_result.get("global_step")
-        else:
-            result["eval_error"] = (ev.stdout + ev.stderr)[-2000:]
+    if name != "ppo_stack" and (run_dir / "checkpoint.pt").is_file():
+        # In this process: a second interpreter would import torch and ManiSkill again.
+        try:
+            module = _trainer(script)
+            from aced_maniskill.runs import parse_cli
+
+            ev = module.main(parse_cli(module.Args, ["--checkpoint", str(run_dir / "checkpoint.pt"), "--evaluate",
+                                                     "--final-eval-episodes", "100", "--runs-dir", str(out / "runs"),
+                                                     "--run-name", run_dir.name + "_eval"]))
+            result["unseen_success_100"] = ev["success_rate"]
+        except Exception as e:  # noqa: BLE001  (recorded: the training part still ran)
+            result["eval_error"] = f"{type(e).__name__}: {e}"
     return result
 
 
