@@ -120,42 +120,41 @@ def reverse_curriculum(curriculum: str, num_envs: int, c_max: int, threshold: fl
     return CurriculumController(num_envs, c_max, threshold, check_period, window, num_workers=num_workers)
 
 
-def training_spawn(args) -> Optional[float]:
+def training_spawn(train_cube_spawn: Optional[float], when_solved: Optional[float]) -> Optional[float]:
     """The cube spawn the training envs start with: --train-cube-spawn, or the task's own while it waits
     on --train-cube-spawn-when-solved."""
-    if getattr(args, "train_cube_spawn_when_solved", None) is not None:
-        return None
-    return getattr(args, "train_cube_spawn", None)
+    return None if when_solved is not None else train_cube_spawn
 
 
-def spawn_widening(args) -> Optional[tuple[float, float]]:
+def spawn_widening(train_cube_spawn: Optional[float], when_solved: Optional[float]) -> Optional[tuple[float, float]]:
     """(half-size, pool solved fraction) of a training spawn widened mid-run, None if it is not."""
-    when_solved = getattr(args, "train_cube_spawn_when_solved", None)
-    return None if when_solved is None else (args.train_cube_spawn, when_solved)
+    return None if when_solved is None else (train_cube_spawn, when_solved)
 
 
-def load_run_demos(args, needed: bool, device, c_max: Optional[int]) -> tuple[Optional[Path], Optional[DemoSet]]:
+def load_run_demos(demo_path: Optional[str], env_id: str, sim_backend: str, control_mode: str, num_demos: Optional[int],
+                   needed: bool, device, c_max: Optional[int]) -> tuple[Optional[Path], Optional[DemoSet]]:
     """The run's demos, the default file generated if it is missing; (None, None) when not needed."""
     if not needed:
         return None, None
-    demo_path = Path(args.demo_path) if args.demo_path else ensure_default_demos(args.env_id, args.sim_backend)
-    demos = load_demos(demo_path, env_id=args.env_id, control_mode=args.control_mode, obs_mode="state",
-                       num_demos=args.num_demos, min_states=c_max + 1 if c_max else None, device=device)
+    demo_path = Path(demo_path) if demo_path else ensure_default_demos(env_id, sim_backend)
+    demos = load_demos(demo_path, env_id=env_id, control_mode=control_mode, obs_mode="state",
+                       num_demos=num_demos, min_states=c_max + 1 if c_max else None, device=device)
     return demo_path, demos
 
 
-def forward_curriculum(args) -> Optional[ForwardCurriculum]:
-    """The run's forward curriculum (None without --forward-curriculum). Its pool must be disjoint from
-    every evaluation seed: the final and per-stage evaluations' and the in-training ones'."""
-    if not args.forward_curriculum or args.evaluate:
+def forward_curriculum(enabled: bool, start_pool_seed: int, start_pool_size: int, seed: int, eval_seed: int,
+                       final_eval_episodes: int, eval_episodes: int) -> Optional[ForwardCurriculum]:
+    """The run's forward curriculum (None unless `enabled`). Its pool must be disjoint from every evaluation
+    seed: the final and per-stage evaluations' and the in-training ones'."""
+    if not enabled:
         return None
     from aced_maniskill.runs import TRAIN_EVAL_SEED_OFFSET
 
-    reserved = [range(args.eval_seed, args.eval_seed + args.final_eval_episodes),
-                range(args.eval_seed + TRAIN_EVAL_SEED_OFFSET, args.eval_seed + TRAIN_EVAL_SEED_OFFSET + args.eval_episodes)]
+    reserved = [range(eval_seed, eval_seed + final_eval_episodes),
+                range(eval_seed + TRAIN_EVAL_SEED_OFFSET, eval_seed + TRAIN_EVAL_SEED_OFFSET + eval_episodes)]
     try:
-        pool = pool_seeds(args.start_pool_seed, args.start_pool_size, reserved)
+        pool = pool_seeds(start_pool_seed, start_pool_size, reserved)
     except ValueError as e:
         raise UsageError(str(e)) from None
     # Its own RNG stream, from the run's seed: a resume restores it from the checkpoint.
-    return ForwardCurriculum(pool, seed=args.seed + 7919)
+    return ForwardCurriculum(pool, seed=seed + 7919)

@@ -9,7 +9,8 @@ import random
 import signal
 from dataclasses import fields, is_dataclass
 from pathlib import Path
-from typing import Callable, Optional
+import sys
+from typing import Callable, Optional, TypeVar
 
 import numpy as np
 import torch
@@ -349,3 +350,28 @@ class StopRequest:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         return False
+
+
+T = TypeVar("T")
+
+
+def run_cli(main: Callable[[T], object], args_type: type[T]) -> None:
+    """Parse `args_type` (against a checkpoint's settings when resuming or evaluating: runs.parse_cli)
+    and run `main`. UsageError and the demo loader's DemoError print one line and exit with status 2;
+    ACED_DEBUG=1 (or --debug where a script has it) re-raises them. Ctrl-C outside the training loop
+    (which saves and exits on its own) prints one line and exits with 130."""
+    from aced_maniskill.demos import DemoError  # the loader's own error type
+
+    args = None
+    try:
+        args = parse_cli(args_type)  # a preset's refusals are usage errors too
+        main(args)
+    except (UsageError, DemoError) as e:
+        if os.environ.get("ACED_DEBUG") == "1" or getattr(args, "debug", False) or "--debug" in sys.argv:
+            raise
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        sys.exit(2)
+    except KeyboardInterrupt:  # Ctrl-C outside the training loop (set-up, BC, the final evaluation)
+        print("interrupted outside the training loop: nothing more was saved (a checkpoint, if any, is the "
+              "last one written)", file=sys.stderr, flush=True)
+        sys.exit(130)

@@ -16,11 +16,12 @@ from aced_maniskill.vector_envs import VecStep, evaluate
 
 
 @torch.no_grad()
-def evaluate_in_training(eval_envs, policy, args, summary: dict, writer, global_step: int, seconds: float,
-                         all_normal: bool, spawn_pending: bool = False) -> dict:
-    """An in-training evaluation (seeds disjoint from the final one's), logged and kept in the summary.
-    `spawn_pending`: the training spawn is still to widen, so the run cannot have converged yet."""
-    result = evaluate(eval_envs, policy, args.eval_episodes, args.eval_seed + TRAIN_EVAL_SEED_OFFSET)
+def evaluate_in_training(eval_envs, policy, episodes: int, eval_seed: int, summary: dict, writer, global_step: int,
+                         seconds: float, all_normal: bool, spawn_pending: bool = False) -> dict:
+    """An in-training evaluation of `episodes` episodes (seeds from eval_seed + TRAIN_EVAL_SEED_OFFSET, disjoint
+    from the final one's), logged and kept in the summary. `spawn_pending`: the training spawn is still to
+    widen, so the run cannot have converged yet."""
+    result = evaluate(eval_envs, policy, episodes, eval_seed + TRAIN_EVAL_SEED_OFFSET)
     result.pop("failed_seeds", None)  # kept for the final evaluation only: the summary holds every in-training one
     result.update(step=global_step, seconds=seconds, all_normal=all_normal)
     if spawn_pending:

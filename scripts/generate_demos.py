@@ -15,7 +15,8 @@ from typing import Literal, Optional
 
 from aced_maniskill.demo_generation import default_demo_path, generate_demos
 from aced_maniskill.demos import trajectory_paths
-from aced_maniskill.errors import UsageError, flag, run_cli
+from aced_maniskill.errors import UsageError, flag
+from aced_maniskill.runs import run_cli
 from aced_maniskill.expert import PLANS
 
 

@@ -23,13 +23,12 @@ from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.advantages import compute_gae
 from aced_maniskill.bc import behaviour_cloning, mean_nll
-from aced_maniskill.errors import run_cli
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.presets import PPO_PRESETS, describe, record as preset_record
 from aced_maniskill.reverse_curriculum import make_expander
 from aced_maniskill.runs import (
     StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
-    save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
+    run_cli, save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
 )
 from aced_maniskill.config import (
     check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum, spawn_widening, task_defaults,
@@ -222,7 +221,8 @@ def resolve_defaults(args: Args) -> Args:
 def make_env(args: Args, num_envs: int, seed: int, train: bool, video_dir: Optional[str] = None):
     return make_vector_env(args.sim_backend, args.env_id, num_envs, seed,
                            env_kwargs(args.control_mode, goal_thresh=args.goal_thresh,
-                                      cube_spawn_half_size=training_spawn(args) if train else None),
+                                      cube_spawn_half_size=training_spawn(args.train_cube_spawn, args.train_cube_spawn_when_solved)
+                                      if train else None),
                            autoreset=train, video_dir=video_dir)
 
 
@@ -330,7 +330,8 @@ def main(args: Args):
     ckpt, eval_ckpt = (None, saved) if args.evaluate else (saved, None)  # resuming / evaluating
     check_args(args)
     args = resolve_defaults(args)
-    forward = forward_curriculum(args)
+    forward = forward_curriculum(args.forward_curriculum and not args.evaluate, args.start_pool_seed, args.start_pool_size,
+                                 args.seed, args.eval_seed, args.final_eval_episodes, args.eval_episodes)
     run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None)
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -343,8 +344,8 @@ def main(args: Args):
     obs_norm = args.obs_norm if args.obs_norm != "auto" else ("demos" if args.aced or args.bc else "running")
     use_bc = args.bc and args.bc_epochs > 0 and ckpt is None and not args.evaluate
     needed = args.eval_stages or not args.evaluate and (args.aced or use_bc or obs_norm == "demos")
-    demo_path, demos = load_run_demos(args, needed=needed,
-                                      device=device, c_max=args.c_max if args.aced or args.eval_stages else None)
+    demo_path, demos = load_run_demos(args.demo_path, args.env_id, args.sim_backend, args.control_mode, args.num_demos,
+                                      needed, device, c_max=args.c_max if args.aced or args.eval_stages else None)
 
     eval_envs = make_env(args, args.num_eval_envs, args.seed + 10_000, train=False,
                          video_dir=str(run_dir / "videos") if args.capture_video else None)
@@ -417,7 +418,7 @@ def main(args: Args):
     if args.aced:
         envs.load_curriculum_demos(str(demo_path), args.num_demos, args.c_max)
     tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start,
-                             widen_spawn=spawn_widening(args))
+                             widen_spawn=spawn_widening(args.train_cube_spawn, args.train_cube_spawn_when_solved))
 
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
@@ -505,8 +506,8 @@ def main(args: Args):
 
             status = f"it {iteration}/{num_iterations} step {global_step} SPS {sps} {tracker.status(period)}"
             if iteration % args.eval_every == 0 or iteration == num_iterations:
-                result = evaluate_in_training(eval_envs, policy, args, summary, writer, global_step, elapsed(),
-                                              tracker.all_normal, tracker.spawn_pending)
+                result = evaluate_in_training(eval_envs, policy, args.eval_episodes, args.eval_seed, summary, writer,
+                                              global_step, elapsed(), tracker.all_normal, tracker.spawn_pending)
                 status += f" | eval success {result['success_rate']:.2f}"
             print(status, flush=True)
             if iteration % args.save_every == 0:

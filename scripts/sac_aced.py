@@ -30,7 +30,7 @@ from aced_maniskill.config import (
     check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum, spawn_widening, task_defaults,
     training_spawn,
 )
-from aced_maniskill.errors import UsageError, run_cli
+from aced_maniskill.errors import UsageError
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.presets import SAC_PRESETS, describe, record as preset_record
 from aced_maniskill.reverse_curriculum import make_expander
@@ -39,7 +39,7 @@ from aced_maniskill.goals import (GoalLayout, HindsightRelabeller, goal_spec, re
 from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
 from aced_maniskill.runs import (
     StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
-    save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
+    run_cli, save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
 )
 from aced_maniskill.training import EpisodeTracker, evaluate_in_training
 from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
@@ -298,7 +298,8 @@ def resolve_defaults(args: Args) -> Args:
 def make_env(args: Args, num_envs: int, seed: int, train: bool, video_dir: Optional[str] = None):
     return make_vector_env(args.sim_backend, args.env_id, num_envs, seed,
                            env_kwargs(args.control_mode, goal_thresh=args.goal_thresh,
-                                      cube_spawn_half_size=training_spawn(args) if train else None),
+                                      cube_spawn_half_size=training_spawn(args.train_cube_spawn, args.train_cube_spawn_when_solved)
+                                      if train else None),
                            autoreset=train, video_dir=video_dir)
 
 
@@ -538,7 +539,8 @@ def main(args: Args):
     ckpt, eval_ckpt = (None, saved) if args.evaluate else (saved, None)  # resuming / evaluating
     check_args(args)
     args = resolve_defaults(args)
-    forward = forward_curriculum(args)
+    forward = forward_curriculum(args.forward_curriculum and not args.evaluate, args.start_pool_seed, args.start_pool_size,
+                                 args.seed, args.eval_seed, args.final_eval_episodes, args.eval_episodes)
     run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None)
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -551,8 +553,8 @@ def main(args: Args):
         "demos" if args.aced or args.demo_replay or args.bc_epochs else "running")
     needed = args.eval_stages or not args.evaluate and (
         args.aced or args.demo_replay or args.bc_epochs > 0 or obs_norm == "demos")
-    demo_path, demos = load_run_demos(args, needed=needed, device=device,
-                                      c_max=args.c_max if args.aced or args.eval_stages else None)
+    demo_path, demos = load_run_demos(args.demo_path, args.env_id, args.sim_backend, args.control_mode, args.num_demos,
+                                      needed, device, c_max=args.c_max if args.aced or args.eval_stages else None)
 
     eval_envs = make_env(args, args.num_eval_envs, args.seed + 10_000, train=False,
                          video_dir=str(run_dir / "videos") if args.capture_video else None)
@@ -634,7 +636,7 @@ def main(args: Args):
         if args.resample_objects:
             envs.set_resample_objects_prob(args.resample_objects)
     tracker = EpisodeTracker(envs, controller, args.c_max, summary, forward, args.forward_start,
-                             widen_spawn=spawn_widening(args))
+                             widen_spawn=spawn_widening(args.train_cube_spawn, args.train_cube_spawn_when_solved))
 
     if ckpt is not None:
         learner.load_state_dict(ckpt)
@@ -733,8 +735,8 @@ def main(args: Args):
             if "q_mean" in stats:
                 status += f" Q {stats['q_mean']:.3f}"
             if iteration % args.eval_every == 0 or iteration == num_iterations:
-                result = evaluate_in_training(eval_envs, policy, args, summary, writer, global_step, elapsed(),
-                                              tracker.all_normal, tracker.spawn_pending)
+                result = evaluate_in_training(eval_envs, policy, args.eval_episodes, args.eval_seed, summary, writer,
+                                              global_step, elapsed(), tracker.all_normal, tracker.spawn_pending)
                 status += f" | eval success {result['success_rate']:.2f}"
             print(status, flush=True)
             if iteration % args.save_every == 0:

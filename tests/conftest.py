@@ -90,6 +90,14 @@ def parse(name, *argv):
     return parse_cli(script(name).Args, list(argv))
 
 
+def forward_of(args):
+    """The forward curriculum a script's parsed Args would build (config.forward_curriculum's checks included)."""
+    from aced_maniskill.config import forward_curriculum
+
+    return forward_curriculum(args.forward_curriculum and not args.evaluate, args.start_pool_seed, args.start_pool_size,
+                              args.seed, args.eval_seed, args.final_eval_episodes, args.eval_episodes)
+
+
 def train(name, *argv) -> str:
     """`python scripts/<name>.py ARGV` in this process (no interpreter start or torch and ManiSkill
     imports per run); returns what it printed. Usage errors raise instead of exiting with 2. The trainers

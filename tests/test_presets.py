@@ -7,9 +7,9 @@ import sys
 
 import pytest
 
-from aced_maniskill.config import check_args, forward_curriculum
+from aced_maniskill.config import check_args
 from aced_maniskill.presets import PPO_PRESETS, SAC_PRESETS
-from conftest import parse, script, train, usage_error
+from conftest import forward_of, parse, script, train, usage_error
 
 CASES = [("sac_aced", name) for name in SAC_PRESETS] + [("ppo_aced", name) for name in PPO_PRESETS]
 
@@ -28,7 +28,7 @@ def test_a_preset_sets_exactly_its_flags_and_they_are_valid(trainer, name):
     assert differ == {"preset"} | {k for k, v in settings.items() if getattr(plain, k) != v}
     assert all(getattr(args, k) == v for k, v in settings.items())
     check_args(args)
-    forward_curriculum(script(trainer).resolve_defaults(args))
+    forward_of(script(trainer).resolve_defaults(args))
 
 
 def help_text(trainer, capsys, monkeypatch):

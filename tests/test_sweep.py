@@ -23,8 +23,8 @@ def test_grid_expands_axes_variants_and_seeds():
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "scripts" / "grids").glob("*.toml")))
 def test_every_grid_cell_is_a_valid_command_line(name):
     """A flag the script does not have, or a value it refuses, fails here, not hours into a sweep."""
-    from aced_maniskill.config import check_args, forward_curriculum
-    from conftest import parse
+    from aced_maniskill.config import check_args
+    from conftest import forward_of, parse
 
     grid = load_grid(name)
     runs = trials(grid, [0])
@@ -33,7 +33,7 @@ def test_every_grid_cell_is_a_valid_command_line(name):
     for run in runs:
         args = parse(module, *run.args)
         check_args(args)
-        forward_curriculum(script(module).resolve_defaults(args))
+        forward_of(script(module).resolve_defaults(args))
 
 
 def test_report_aggregation_by_hand():
