@@ -155,6 +155,31 @@ def test_a_reset_from_a_pool_seed_is_the_plain_envs_reset_with_that_seed(env_id)
     env.close()
 
 
+@pytest.mark.parametrize("env_id", ["PickCubeBinary-v1", "StackCubeBinary-v1", "PickCube-v1"])
+def test_two_envs_given_the_same_pool_seed_start_alike_and_another_seed_elsewhere(env_id):
+    """Two CPU envs with different seeds and histories: the same pool seed gives the same start state, whatever
+    each did before; another pool seed gives another start."""
+    import gymnasium as gym
+    import torch
+
+    from aced_maniskill.reset_hook import demo_reset_spec
+
+    envs = [gym.make(demo_reset_spec(env_id), obs_mode="state", control_mode="pd_ee_delta_pos") for _ in range(2)]
+    for k, env in enumerate(envs):
+        env.reset(seed=100 + k)
+        for _ in range(k + 1):
+            env.reset()
+    states = []
+    for seed in (5, 5, 6):
+        env = envs[len(states) % 2]
+        env.unwrapped.set_next_start_seeds(seed)
+        env.reset()
+        states.append(env.unwrapped.get_state().clone())
+    assert torch.equal(states[0], states[1]) and not torch.allclose(states[0], states[2])
+    for env in envs:
+        env.close()
+
+
 def test_autoreset_workers_start_from_the_pushed_seeds_and_report_them():
     import gymnasium as gym
     import torch
