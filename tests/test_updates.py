@@ -198,3 +198,10 @@ def test_ppo_updates_move_the_policy_to_the_rewarded_action():
     with torch.no_grad():
         error = (agent.act(probe) - BEST).norm(dim=1).mean()
     assert start > 0.4 and error < 0.15, (float(start), float(error))
+
+
+def test_an_update_returns_its_stats_as_tensors_not_host_floats():
+    """A float from .item() would sync the GPU several times per update (the loop logs only the last update's)."""
+    stats = learner("sac").update(bandit_batch(32, torch.Generator().manual_seed(6)))
+    assert stats.keys() >= {"q_loss", "q_mean", "target_mean", "actor_loss", "entropy"}
+    assert all(isinstance(v, torch.Tensor) and not v.requires_grad for v in stats.values())
