@@ -73,7 +73,7 @@ class ReplayBuffer:
     def add(self, obs, actions, rewards, next_obs, terminated, done=None, demo=None) -> None:
         """Append a batch of transitions, overwriting the oldest once full; with `done`, one per env. `demo`
         marks demo transitions (default: none are)."""
-        demo = torch.zeros(len(obs), dtype=torch.bool) if demo is None else demo
+        demo = torch.zeros(len(obs), dtype=torch.bool, device=self.device) if demo is None else demo
         batch = dict(obs=obs, actions=actions, rewards=rewards, next_obs=next_obs, terminated=terminated, demo=demo)
         n = len(obs)
         if n > self.capacity:  # only the newest capacity of them survive anyway

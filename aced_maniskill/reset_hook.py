@@ -16,7 +16,6 @@ import contextlib
 import dataclasses
 from typing import Optional, Sequence, Union
 
-import numpy as np
 import torch
 
 from mani_skill.utils import common, tree
@@ -76,10 +75,8 @@ class DemoResetMixin:
         if frontier is None:
             self._frontier = None
             return
-        frontier = torch.as_tensor(np.asarray(frontier) if not isinstance(frontier, torch.Tensor) else frontier,
-                                   dtype=torch.long, device=self.device).reshape(-1)
-        probs = torch.as_tensor(np.asarray(probs) if not isinstance(probs, torch.Tensor) else probs,
-                                dtype=torch.float64, device=self.device).reshape(-1)
+        frontier = torch.as_tensor(common.to_numpy(frontier), dtype=torch.long, device=self.device).reshape(-1)
+        probs = torch.as_tensor(common.to_numpy(probs), dtype=torch.float64, device=self.device).reshape(-1)
         if len(frontier) != self._demos.num_demos or len(probs) != self._demos.num_demos:
             raise ValueError(f"got a frontier of {len(frontier)} and {len(probs)} probabilities for {self._demos.num_demos} demos")
         if bool(((frontier < 0) | (frontier >= self._demos.num_states.to(self.device))).any()):
@@ -92,19 +89,10 @@ class DemoResetMixin:
         if self._demos is None:
             raise RuntimeError("load demos with load_curriculum_demos(...) before setting start states")
         if states is not None:
-            check_state_layout(DemoSet(self._demos.env_id, None, None, [], None, None, states, None, None),
-                               self.get_state_dict(), source="the start states")
-            states = _to_device(states, self.device)
+            check_state_layout(dataclasses.replace(self._demos, states=states), self.get_state_dict(),
+                               source="the start states")
+            states = common.to_tensor(states, device=self.device)
         self._start_states = states
-
-    @property
-    def demo_frontier(self):
-        return None if self._frontier is None else (self._frontier[0].clone(), self._frontier[1].clone())
-
-    @demo_frontier.setter
-    def demo_frontier(self, value) -> None:
-        # Lets a gymnasium vector env push the frontier to every worker: set_attr("demo_frontier", [...]).
-        self.set_demo_frontier(*value) if value is not None else self.set_demo_frontier(None, None)
 
     def set_curriculum_stages(self, stages: Union[int, Sequence[int], torch.Tensor]) -> None:
         """Stage per env: 1..C_max for curriculum resets, 0 for the task's own resets."""
@@ -202,8 +190,7 @@ class DemoResetMixin:
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         # ManiSkill passes options["env_idx"] as given: a list, an array or a CPU tensor.
-        env_idx = torch.as_tensor(common.to_numpy(env_idx) if not isinstance(env_idx, torch.Tensor) else env_idx,
-                                  device=self.device).long().reshape(-1)
+        env_idx = common.to_tensor(env_idx, device=self.device).long().reshape(-1)
         self._pending_demo_obs = None
         self._episode_stage[env_idx] = NORMAL_STAGE
         self._episode_demo[env_idx] = -1
@@ -225,38 +212,39 @@ class DemoResetMixin:
         if len(env_ids) == 0:
             return
         uniforms = self._batched_episode_rng[common.to_numpy(env_ids)].uniform(0.0, 1.0, (2,))
-        if self._start_states is not None:
+        flat = None
+        if self._start_states is not None:  # reverse curriculum generation's start set
             from aced_maniskill.reverse_curriculum import BROWNIAN_DEMO, state_count
 
-            picks = torch.as_tensor(uniforms[:, 0], dtype=torch.float64) * state_count(self._start_states)
-            picks = picks.long().clamp(max=state_count(self._start_states) - 1).to(self.device)
-            self.set_state_dict(tree.slice(self._start_states, picks), env_ids)
-            if hasattr(self, "_contacts_stale"):
-                self._contacts_stale[env_ids] = True
-            self._episode_stage[env_ids] = stages
-            self._episode_demo[env_ids] = BROWNIAN_DEMO
-            self._episode_demo_start[env_ids] = picks
-            self.last_demo_starts = (env_ids, torch.full_like(picks, BROWNIAN_DEMO), picks)
-            return
-        if self._frontier is None:
-            uniforms = torch.as_tensor(uniforms, dtype=torch.float32).reshape(len(env_ids), 2)
-            demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max, uniforms)
+            count = state_count(self._start_states)
+            indices = (torch.as_tensor(uniforms[:, 0], dtype=torch.float64) * count).long().clamp(max=count - 1)
+            indices = indices.to(self.device)
+            demo_ids = torch.full_like(indices, BROWNIAN_DEMO)
+            start = tree.slice(self._start_states, indices)
         else:
-            uniforms = torch.as_tensor(uniforms, dtype=torch.float64).reshape(len(env_ids), 2)
-            frontier, probs = self._frontier
-            demo_ids, indices = sample_per_demo_starts(frontier, self._demos.num_states.to(self.device), probs, uniforms)
-        self._episode_demo[env_ids] = demo_ids.to(self.device)
-        self._episode_demo_start[env_ids] = indices.to(self.device)
-        flat = self._demos.flat_index(demo_ids, indices)
+            if self._frontier is None:
+                uniforms = torch.as_tensor(uniforms, dtype=torch.float32).reshape(len(env_ids), 2)
+                demo_ids, indices = sample_demo_starts(self._demos.num_states, stages, self._c_max, uniforms)
+            else:
+                uniforms = torch.as_tensor(uniforms, dtype=torch.float64).reshape(len(env_ids), 2)
+                frontier, probs = self._frontier
+                demo_ids, indices = sample_per_demo_starts(frontier, self._demos.num_states.to(self.device), probs,
+                                                           uniforms)
+            flat = self._demos.flat_index(demo_ids, indices)
+            start = self._demos.states_at(flat)
         # The task's own state API: tasks that keep extra state (goals, targets) restore it there.
-        self.set_state_dict(self._demos.states_at(flat), env_ids)
+        self.set_state_dict(start, env_ids)
         if hasattr(self, "_contacts_stale"):
             # Contact forces still describe the previous episode until a sim step: the task masks its grasp
-            # flags after its own resets, and a demo state without recorded observations is masked the same.
+            # flags after its own resets, and a state without recorded observations is masked the same.
             self._contacts_stale[env_ids] = True
         self._episode_stage[env_ids] = stages
+        self._episode_demo[env_ids] = demo_ids.to(self.device)
+        self._episode_demo_start[env_ids] = indices.to(self.device)
         # What the last reset drew, for logging and tests.
         self.last_demo_starts = (env_ids, demo_ids, indices)
+        if flat is None:  # a start-set state: the task's own observation, no fresh goals or objects
+            return
         # The observation must be the demo's where it was recorded: contact-based terms are stale
         # until a sim step. Demos without observations get the task's own observation of the state.
         if self._demos.obs is not None:
@@ -418,12 +406,6 @@ class DemoResetMixin:
         self._episode_fresh_goal = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._episode_fresh_objects = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._pending_own_obs = None
-
-
-def _to_device(states, device):
-    if isinstance(states, dict):
-        return {k: _to_device(v, device) for k, v in states.items()}
-    return torch.as_tensor(states, device=device)
 
 
 def with_demo_resets(task_cls: type, *mixins: type) -> type:

@@ -20,7 +20,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from mani_skill.utils import tree
+from mani_skill.utils import common, tree
 
 from aced_maniskill.curriculum import NORMAL_STAGE
 
@@ -35,15 +35,7 @@ def select_good_starts(successes: np.ndarray, episodes: np.ndarray, r_min: float
 
 
 def state_count(states: dict) -> int:
-    return len(next(iter(_leaf_values(states))))
-
-
-def _leaf_values(x):
-    if isinstance(x, dict):
-        for v in x.values():
-            yield from _leaf_values(v)
-    else:
-        yield x
+    return tree.shape(states, first_only=True)[0]
 
 
 def brownian_rollouts(env, starts: dict, num_new: int, horizon: int, noise: float, rng: np.random.Generator):
@@ -59,13 +51,13 @@ def brownian_rollouts(env, starts: dict, num_new: int, horizon: int, noise: floa
     num_starts, a_dim = state_count(starts), low.shape[0]
     if horizon == 0:
         parents = rng.integers(0, num_starts, num_new)
-        return (tree.slice(starts, torch.as_tensor(parents, device=_device_of(starts))), parents,
+        return (tree.slice(starts, torch.as_tensor(parents)), parents,
                 torch.zeros((num_new, 0, a_dim)), np.zeros(num_new, dtype=np.int64))
     new, parents, actions, steps = [], [], [], []
     count = 0
     while count < num_new:
         chosen = rng.integers(0, num_starts, b)
-        env.set_state_dict(_on(tree.slice(starts, torch.as_tensor(chosen, device=_device_of(starts))), device))
+        env.set_state_dict(common.to_tensor(tree.slice(starts, torch.as_tensor(chosen)), device=device))
         env.agent.controller.reset()  # controller targets from the set state, as a reset sets them
         taken = torch.zeros((b, horizon, a_dim), device=device)
         for k in range(horizon):
@@ -73,19 +65,13 @@ def brownian_rollouts(env, starts: dict, num_new: int, horizon: int, noise: floa
             a = torch.maximum(torch.minimum(a, high), low)
             env.step(a)
             taken[:, k] = a
-            new.append(_clone(env.get_state_dict()))  # the sim's buffers change at the next step
+            new.append(common.torch_clone_dict(env.get_state_dict()))  # the sim's buffers change at the next step
             parents.append(chosen.copy())
             actions.append(taken.clone())
             steps.append(np.full(b, k + 1))
             count += b
-    states = tree.cat(new)
-    keep = torch.arange(num_new)
-    return (tree.slice(states, keep.to(_device_of(states))), np.concatenate(parents)[:num_new],
+    return (tree.slice(tree.cat(new), slice(0, num_new)), np.concatenate(parents)[:num_new],
             torch.cat(actions)[:num_new].cpu(), np.concatenate(steps)[:num_new])
-
-
-def _device_of(states: dict):
-    return next(iter(_leaf_values(states))).device
 
 
 class BrownianCurriculum:
@@ -105,8 +91,8 @@ class BrownianCurriculum:
         self.num_envs, self.expand = num_envs, expand
         self.num_new, self.num_old, self.r_min, self.r_max, self.round_steps = num_new, num_old, r_min, r_max, round_steps
         self.rng = np.random.default_rng(seed)
-        self.good = _to_cpu(goal_states)
-        self.old = _to_cpu(goal_states)  # every good start so far
+        self.good = common.to_cpu_tensor(goal_states)
+        self.old = common.to_cpu_tensor(goal_states)  # every good start so far
         self.starts = None  # this round's
         self.round, self.round_start_step = 0, 0
         self.history: list[dict] = []
@@ -115,7 +101,7 @@ class BrownianCurriculum:
     # -- the rule ----------------------------------------------------------------------------------------
     def begin_round(self, global_step: int = 0) -> dict:
         """This round's starts: num_new Brownian states from the good starts, then num_old of every good one."""
-        new = _to_cpu(self.expand(self.good, self.num_new, self.rng)) if self.num_new else None
+        new = common.to_cpu_tensor(self.expand(self.good, self.num_new, self.rng)) if self.num_new else None
         old_idx = torch.as_tensor(self.rng.integers(0, state_count(self.old), self.num_old))
         parts = [p for p in (new, tree.slice(self.old, old_idx) if self.num_old else None) if p is not None]
         self.starts = tree.cat(parts)
@@ -219,21 +205,3 @@ def make_expander(env_id: str, sim_backend: str, kwargs: dict, horizon: int, noi
 
     expand.env = env
     return expand
-
-
-def _on(states, device):
-    if isinstance(states, dict):
-        return {k: _on(v, device) for k, v in states.items()}
-    return states.to(device)
-
-
-def _clone(states):
-    if isinstance(states, dict):
-        return {k: _clone(v) for k, v in states.items()}
-    return states.clone()
-
-
-def _to_cpu(states: dict) -> dict:
-    if isinstance(states, dict):
-        return {k: _to_cpu(v) for k, v in states.items()}
-    return states.detach().to("cpu")

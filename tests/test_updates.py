@@ -80,8 +80,9 @@ def test_q_filtered_bc_by_hand():
 
 @pytest.mark.parametrize("algo", ["sac", "ddpg"])
 def test_actor_bc_coef_zero_leaves_the_update_as_it_was_and_a_positive_one_clones_the_demos(algo):
-    """lambda = 0: the same parameters whatever rows are marked demo (the term is not computed). lambda > 0 without
-    the filter: a few hundred updates pull the policy to the demo action on demo rows, away from the reward's best."""
+    """lambda = 0: the same parameters whatever rows are marked demo (the demo marks change nothing). lambda > 0
+    without the filter: a few hundred updates pull the policy to the demo action on demo rows, away from the reward's
+    best (fails if the term is not added, or not on the demo rows)."""
     batch = dict(bandit_batch(64, torch.Generator().manual_seed(4)))
     results = []
     for demo in (torch.zeros(64, dtype=torch.bool), torch.ones(64, dtype=torch.bool)):
