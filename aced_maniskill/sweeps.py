@@ -90,26 +90,33 @@ def trials(grid: Grid, seeds: list[int], overrides: Optional[dict] = None) -> li
 
 
 def select(grid: Grid, runs: list[Trial], only: dict) -> list[Trial]:
-    """The runs whose cell has every AXIS=VALUE of `only` ("variant" names a variant)."""
+    """The runs whose cell has, for every AXIS of `only`, one of its comma-separated VALUEs ("variant"
+    names a variant): {"variant": "a,b"} keeps the cells of variants a and b."""
     axes = {k: [str(v) for v in values] for k, values in grid.axes.items()}
     if grid.variants:
         axes["variant"] = list(grid.variants)
+    wanted = {}
     for key, value in only.items():
         if key not in axes:
             raise UsageError(f"--only {key}={value}: grid {grid.name} has no axis {key} "
                              f"(its axes: {', '.join(axes) or 'none'})")
-        if str(value) not in axes[key]:
-            raise UsageError(f"--only {key}={value}: axis {key} of grid {grid.name} takes {', '.join(axes[key])}")
-    return [r for r in runs if all(str(r.settings[k]) == str(v) for k, v in only.items())]
+        wanted[key] = str(value).split(",")
+        for v in wanted[key]:
+            if v not in axes[key]:
+                raise UsageError(f"--only {key}={v}: axis {key} of grid {grid.name} takes {', '.join(axes[key])}")
+    return [r for r in runs if all(str(r.settings[k]) in vs for k, vs in wanted.items())]
 
 
-def parse_overrides(items: list[str], flag: str = "--set") -> dict:
+def parse_overrides(items: list[str], flag: str = "--set", split_lists: bool = True) -> dict:
     out = {}
     for item in items:
         if "=" not in item:
             raise UsageError(f"{flag} takes KEY=VALUE (a flag without its dashes), got {item!r}")
         key, value = item.split("=", 1)
-        out[key.strip().lstrip("-")] = {"true": True, "false": False}.get(value.lower(), value)
+        value = {"true": True, "false": False}.get(value.lower(), value)
+        if split_lists and isinstance(value, str) and len(value.split()) > 1:
+            value = value.split()  # hidden="128 128" is a list flag: --hidden 128 128
+        out[key.strip().lstrip("-")] = value
     return out
 
 

@@ -44,7 +44,7 @@ class RunArgs:
     set: tuple[str, ...] = ()
     """KEY=VALUE flags that replace the grid's fixed ones (e.g. demo-path=demos/x.h5)"""
     only: tuple[str, ...] = ()
-    """AXIS=VALUE (variant=NAME for a variant): run only the cells with all of these; the report
+    """AXIS=VALUE[,VALUE...] (variant=NAME for a variant): run only the cells that match every AXIS; the report
     still lists the grid's other cells, as unfinished until they run"""
     address: Optional[str] = None
     """Ray cluster to run on ("auto": the one this machine belongs to); default: a local instance"""
@@ -90,7 +90,7 @@ def run_sweep(args: RunArgs) -> None:
     grid = load_grid(args.grid)
     out = Path(args.out or Path("sweeps") / grid.name).resolve()
     todo = trials(grid, list(args.seeds), parse_overrides(list(args.set)))
-    chosen = {t.run_name for t in select(grid, todo, parse_overrides(list(args.only), flag="--only"))}
+    chosen = {t.run_name for t in select(grid, todo, parse_overrides(list(args.only), flag="--only", split_lists=False))}
     (out / "logs").mkdir(parents=True, exist_ok=True)
     # The record keeps the runs of earlier calls of this grid with other seeds, so the report still covers them.
     runs = [dict(run_name=t.run_name, cell=t.cell, seed=t.seed, settings=t.settings, args=t.args) for t in todo]

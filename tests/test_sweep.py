@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from aced_maniskill.sweeps import aggregate, flags, load_grid, mean_ci, mean_milestones, trials
+from aced_maniskill.sweeps import aggregate, flags, load_grid, mean_ci, mean_milestones, parse_overrides, trials
 from conftest import ROOT, script
 
 
@@ -133,6 +133,16 @@ def test_the_sweeps_log_says_interrupted_runs_are_resumable():
     assert sweep.ended_run(0, None, log)[0] == sweep.ended_run(2, done, log)[0] == "failed"
 
 
+def test_set_passes_a_spaced_value_as_a_list_flag():
+    """--set hidden="128 128" must reach the trainer as --hidden 128 128 (one word "128 128" is a tyro
+    parse error, exit 2, in every cell); a plain value and a boolean stay as they were."""
+    grid = load_grid("stack-20demo-screen")
+    (run, *_) = trials(grid, [0], parse_overrides(["hidden=128 128", "utd=0.25", "save-buffer=false"]))
+    i = run.args.index("--hidden")
+    assert run.args[i:i + 3] == ["--hidden", "128", "128"] and run.args[run.args.index("--utd") + 1] == "0.25"
+    assert "--no-save-buffer" in run.args and "--save-buffer" not in run.args
+
+
 def test_only_runs_the_chosen_cells_and_refuses_unknown_axes_or_values(tmp_path, monkeypatch, capsys):
     """--only env-id=PickCube-v1 of pick-5demo-best: its run is finished here, so nothing is left to
     run and Ray must not start; without the filter the PickCubeBinary-v1 run would start it. The
@@ -145,6 +155,10 @@ def test_only_runs_the_chosen_cells_and_refuses_unknown_axes_or_values(tmp_path,
     chosen = select(grid, runs, {"env-id": "PickCube-v1"})
     assert [r.run_name for r in chosen] == [f"env-id=PickCube-v1__variant=her_fresh_forward__seed{s}" for s in (0, 1)]
     assert select(grid, runs, {"variant": "her_fresh_forward"}) == runs
+    both = select(grid, runs, {"env-id": "PickCube-v1,PickCubeBinary-v1"})
+    assert both == runs  # a comma lists alternatives of one axis, so both cells are kept
+    with pytest.raises(UsageError, match="axis env-id of grid pick-5demo-best takes"):
+        select(grid, runs, {"env-id": "PickCube-v1,StackCube-v1"})
     with pytest.raises(UsageError, match="has no axis num-demos .its axes: env-id, variant"):
         select(grid, runs, {"num-demos": "5"})
     with pytest.raises(UsageError, match="axis env-id of grid pick-5demo-best takes PickCubeBinary-v1, PickCube-v1"):
