@@ -95,16 +95,88 @@ def _fresh_fields(cli) -> Optional[frozenset]:
     return None
 
 
+def sectioned_cli(args_type: type):
+    """A CLI schema for `args_type` whose --help lists its flags in sections, from the class's
+    `sections`: ((name, description, field names), ...), the first named "" for the everyday flags at the
+    top. Flag names stay those of the flat class (tyro's OmitArgPrefixes), and every field is in exactly
+    one section. None where the class has no sections."""
+    sections = getattr(args_type, "sections", None)
+    if sections is None:
+        return None
+    import typing
+
+    import tyro
+    from tyro import _docstrings
+
+    by_name = {f.name: f for f in fields(args_type)}
+    listed = [n for _, _, names in sections for n in names]
+    unknown, twice = set(listed) - set(by_name), {n for n in listed if listed.count(n) > 1}
+    missing = [n for n in by_name if n not in listed]
+    if unknown or twice or missing:
+        raise AssertionError(f"{args_type.__qualname__}.sections: unknown {sorted(unknown)}, listed twice "
+                             f"{sorted(twice)}, in no section {missing}")
+    hints = typing.get_type_hints(args_type, include_extras=True)
+
+    def doc(name):
+        try:  # the help tyro would read from the field's docstring
+            return _docstrings.get_field_docstring(args_type, name, ())
+        except (OSError, TypeError):  # no source to read (a module loaded from a path, not imported)
+            return None
+
+    def spec(name):
+        f, kind = by_name[name], hints[name]
+        if typing.get_origin(kind) is not typing.Annotated:
+            kind = typing.Annotated[kind, tyro.conf.arg(help=doc(name))]
+        default = (dataclasses.field(default_factory=f.default_factory) if f.default_factory is not dataclasses.MISSING
+                   else dataclasses.field(default=f.default))
+        return name, kind, default
+
+    top = []
+    for key, description, names in sections:
+        if not key:
+            top += [spec(n) for n in names]
+            continue
+        group = dataclasses.make_dataclass(key, [spec(n) for n in names])
+        group.__doc__ = description
+        top.append((key, typing.Annotated[group, tyro.conf.arg(help=description)],
+                    dataclasses.field(default_factory=group)))
+    return tyro.conf.OmitArgPrefixes[dataclasses.make_dataclass(args_type.__name__, top)]
+
+
+def _parse(args_type: type, argv: list, default=None):
+    """tyro.cli of `args_type`, through its sectioned schema where it has one (same flags, same values)."""
+    import typing
+
+    import tyro
+
+    schema = sectioned_cli(args_type)
+    if schema is None:
+        return tyro.cli(args_type, args=argv, default=default)
+    outer = typing.get_args(schema)[0]
+    sections = args_type.sections
+    nested = None
+    if default is not None:
+        values = {f.name: getattr(default, f.name) for f in fields(args_type)}
+        groups = {f.name: f.type for f in fields(outer)}
+        nested = outer(**{n: values[n] for key, _, names in sections if not key for n in names},
+                      **{key: typing.get_args(groups[key])[0](**{n: values[n] for n in names})
+                         for key, _, names in sections if key})
+    parsed = tyro.cli(schema, args=argv, default=nested)
+    flat = {}
+    for key, _, names in sections:
+        source = getattr(parsed, key) if key else parsed
+        flat.update({n: getattr(source, n) for n in names})
+    return args_type(**flat)
+
+
 def parse_cli(args_type: type, argv: Optional[list] = None):
     """The script's Args from the command line. For --resume FILE or --checkpoint FILE --evaluate,
     tyro parses against the checkpoint's settings as defaults, so a flag given at any value (the
     class default included, e.g. --no-save-buffer) is told apart from a flag not given."""
     import sys
 
-    import tyro
-
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
-    cli = tyro.cli(args_type, args=argv)
+    cli = _parse(args_type, argv)
     fresh = _fresh_fields(cli)
     preset = getattr(cli, "preset", None)
     if preset is not None:
@@ -113,7 +185,7 @@ def parse_cli(args_type: type, argv: Optional[list] = None):
                              "checkpoint's: drop --preset")
         chosen = args_type.presets[preset]
         # The preset's values become the defaults, so any flag on the command line wins over them.
-        cli = tyro.cli(args_type, args=argv, default=dataclasses.replace(args_type(), **chosen.settings))
+        cli = _parse(args_type, argv, default=dataclasses.replace(args_type(), **chosen.settings))
         if chosen.env_ids is not None and cli.env_id not in chosen.env_ids:
             raise UsageError(f"--preset {preset} was measured on {', '.join(chosen.env_ids)}, not {cli.env_id}: "
                              f"choose another preset or drop it")
@@ -127,7 +199,7 @@ def parse_cli(args_type: type, argv: Optional[list] = None):
     defaults = args_type()
     base = args_type(**{f.name: saved[f.name] if f.name in saved and f.name not in fresh else getattr(defaults, f.name)
                         for f in fields(args_type)})
-    return tyro.cli(args_type, args=argv, default=base)
+    return _parse(args_type, argv, default=base)
 
 
 def check_against_checkpoint(cli, ckpt_args: dict, free: set, why: str):

@@ -202,6 +202,26 @@ class Args:
 
 
 Args.presets = PPO_PRESETS  # --preset NAME (runs.parse_cli)
+# --help in sections, everyday flags first (runs.parse_cli); the flags keep their names.
+Args.sections = (
+    ("", "", ("preset", "env_id", "num_demos", "seed", "total_timesteps", "sim_backend", "run_name")),
+    ("task", "the task and its training starts",
+     ("control_mode", "goal_thresh", "train_cube_spawn", "train_cube_spawn_when_solved")),
+    ("demos_and_curriculum", "the demos, ACED's reverse curriculum (or another) and the BC warm start",
+     ("demo_path", "aced", "curriculum", "c_max", "threshold", "window", "curriculum_workers", "check_every_steps",
+      "reverse_step_size", "brownian_new", "brownian_old", "brownian_horizon", "brownian_noise", "r_min", "r_max",
+      "brownian_round_steps", "bc", "bc_epochs", "bc_lr", "bc_batch_size", "bc_heldout", "bc_patience")),
+    ("forward_curriculum", "RFCL's forward curriculum over the task's own starts, after the reverse one",
+     ("forward_curriculum", "start_pool_size", "start_pool_seed", "forward_start")),
+    ("learning", "PPO",
+     ("num_envs", "num_steps", "learning_rate", "anneal_lr", "gamma", "gae_lambda", "num_minibatches",
+      "update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef", "max_grad_norm", "target_kl",
+      "min_std", "obs_norm", "torch_deterministic")),
+    ("evaluation_and_runs", "evaluations, logs, checkpoints and run folders",
+     ("stop_on_convergence", "eval_every", "eval_episodes", "final_eval_episodes", "eval_stages", "eval_seed",
+      "num_eval_envs", "capture_video", "save_every", "exp_name", "runs_dir", "resume", "checkpoint", "evaluate",
+      "debug")),
+)
 
 
 def resolve_defaults(args: Args) -> Args:

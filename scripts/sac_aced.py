@@ -239,6 +239,29 @@ class Args:
 
 
 Args.presets = SAC_PRESETS  # --preset NAME (runs.parse_cli)
+# --help in sections, everyday flags first (runs.parse_cli); the flags keep their names.
+Args.sections = (
+    ("", "", ("preset", "env_id", "num_demos", "algo", "seed", "total_timesteps", "sim_backend", "run_name")),
+    ("task", "the task and its training starts",
+     ("control_mode", "goal_thresh", "train_cube_spawn", "train_cube_spawn_when_solved")),
+    ("demos_and_curriculum", "the demos, ACED's reverse curriculum (or another) and learning from the demos",
+     ("demo_path", "aced", "curriculum", "c_max", "threshold", "window", "curriculum_workers", "check_every_steps",
+      "reverse_step_size", "brownian_new", "brownian_old", "brownian_horizon", "brownian_noise", "r_min", "r_max",
+      "brownian_round_steps", "demo_replay", "demo_ratio", "demo_ratio_after", "keep_curriculum_replay", "bc_epochs",
+      "actor_bc_coef", "q_filter")),
+    ("forward_curriculum", "RFCL's forward curriculum over the task's own starts, after the reverse one",
+     ("forward_curriculum", "start_pool_size", "start_pool_seed", "forward_start")),
+    ("goals", "hindsight goals and fresh goals or objects at demo resets",
+     ("her_ratio", "her_demos", "her_goals", "resample_goal", "resample_objects")),
+    ("learning", "the off-policy learner",
+     ("num_envs", "buffer_size", "batch_size", "learning_starts", "utd", "gamma", "hidden", "layer_norm", "tau",
+      "target_period", "policy_lr", "q_lr", "policy_frequency", "num_q", "num_min_q", "alpha", "autotune",
+      "exploration_noise", "obs_norm", "torch_threads")),
+    ("evaluation_and_runs", "evaluations, logs, checkpoints and run folders",
+     ("stop_on_convergence", "eval_every", "eval_episodes", "final_eval_episodes", "eval_stages",
+      "eval_fresh_objects", "eval_seed", "num_eval_envs", "capture_video", "steps_per_iteration", "save_every",
+      "save_buffer", "exp_name", "runs_dir", "resume", "checkpoint", "evaluate", "debug")),
+)
 
 
 ALGO_DEFAULTS = {

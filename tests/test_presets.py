@@ -72,3 +72,47 @@ def test_the_summary_records_the_preset_and_what_it_set(tmp_path):
     summary = json.loads((tmp_path / "her" / "summary.json").read_text())
     assert summary["preset"] == dict(name="her-baseline", settings=SAC_PRESETS["her-baseline"].settings)
     assert summary["args"]["preset"] == "her-baseline" and summary["args"]["aced"] is False
+
+
+SECTION_ARGV = [
+    (), ("--num-demos", "5", "--hidden", "128", "128", "--no-layer-norm", "--forward-curriculum", "--her-ratio", "0.8",
+         "--curriculum", "per-demo", "--eval-stages", "--seed", "3"),
+]
+
+
+@pytest.mark.parametrize("argv", SECTION_ARGV)
+def test_the_sectioned_command_line_parses_as_the_flat_one(argv):
+    """--help in sections must not change a flag's name or value: the sectioned schema parses to the same
+    Args as tyro on the flat class (a flag dropped from its section, or a default lost in nesting, differs)."""
+    import tyro
+
+    trainer = script("sac_aced")
+    assert parse("sac_aced", *argv) == tyro.cli(trainer.Args, args=list(argv))
+
+
+def test_help_lists_each_flag_in_its_section_and_every_field_has_one(capsys, monkeypatch):
+    """Sections in the order the trainer gives them, each flag under its own header; a field left out of
+    every section (a new flag nobody placed) is refused by name before anything parses."""
+    from aced_maniskill.runs import sectioned_cli
+
+    for trainer in ("sac_aced", "ppo_aced"):
+        sections = script(trainer).Args.sections
+        text = help_text(trainer, capsys, monkeypatch)
+        heads = [text.index(f"{key.replace('_', '-')} options") for key, _, _ in sections[1:]]
+        assert heads == sorted(heads), trainer
+        bounds = [0] + heads + [len(text)]
+        for i, (_, _, names) in enumerate(sections):
+            for name in names:
+                flag = "--" + name.replace("_", "-")
+                at = min(text.find(f" {flag}{end}", bounds[i]) % (len(text) + 1) for end in " ,")
+                assert at < bounds[i + 1], (trainer, flag)
+        assert "seed of torch, numpy, python and the envs" in text  # the fields' docstrings are the help
+
+    @dataclasses.dataclass
+    class Two:
+        a: int = 1
+        b: int = 2
+
+    Two.sections = (("", "", ("a",)),)
+    with pytest.raises(AssertionError, match=r"in no section \['b'\]"):
+        sectioned_cli(Two)
