@@ -22,6 +22,7 @@ from torch.nn import functional as F
 from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.advantages import compute_gae
+from aced_maniskill.args import CurriculumArgs, EvaluationArgs, ForwardCurriculumArgs, TaskArgs, help_sections
 from aced_maniskill.bc import behaviour_cloning, mean_nll
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.presets import PPO_PRESETS, describe, record as preset_record
@@ -39,67 +40,15 @@ from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stage
 
 
 @dataclass
-class Args:
+class Args(EvaluationArgs, ForwardCurriculumArgs, CurriculumArgs, TaskArgs):
+    # The task, demo, curriculum and evaluation flags are the shared ones (aced_maniskill/args.py).
     preset: Annotated[Optional[Literal[tuple(PPO_PRESETS)]], tyro.conf.arg(help=describe(PPO_PRESETS))] = None
-    env_id: str = "PickCubeBinary-v1"
-    """task id (PickCubeBinary-v1 or StackCubeBinary-v1)"""
     exp_name: str = "ppo_aced"
     """name of this experiment, the start of the run name"""
-    run_name: Optional[str] = None
-    """run folder name under runs/ (default: <env-id>__<exp-name>__<seed>__<time>); never overwritten"""
-    seed: int = 1
-    """seed of torch, numpy, python and the envs"""
     torch_deterministic: bool = True
     """torch.backends.cudnn.deterministic"""
-    sim_backend: Literal["auto", "cpu", "gpu"] = "auto"
-    """cpu: one env per worker process (AsyncVectorEnv); gpu: ManiSkill GPU sim; auto: gpu if CUDA"""
-    control_mode: str = "pd_ee_delta_pos"
-    """robot control mode (the demos must use the same)"""
-    goal_thresh: Optional[float] = None
-    """success distance to the goal in m (default: the task's, 0.025; the paper used 0.05 pick, 0.04 stack)"""
-    train_cube_spawn: Optional[float] = None
-    """PickCubeBinary-v1: half-size (m) of the cube's spawn square in the training envs (the task's is
-    0.1; evaluations keep it): normal and forward-curriculum starts with the cube farther out"""
-    train_cube_spawn_when_solved: Optional[float] = None
-    """widen the training spawn to --train-cube-spawn only once this fraction of the forward curriculum's pool
-    is solved (the task's own starts first; 0: as soon as the pool draws); default: from the start"""
 
-    # Demos and ACED
-    demo_path: Optional[str] = None
-    """trajectory .h5 in ManiSkill's format (default: demos/<env-id>/expert_100.h5, generated if missing)"""
-    num_demos: Optional[int] = None
-    """use the first N demos of the file (default: all)"""
-    aced: bool = True
-    """ACED curriculum resets from the demos (--no-aced: the task's own initial states only)"""
-    curriculum: Literal["sections", "per-demo", "brownian"] = "sections"
-    """the reverse curriculum: ACED's sections (Algorithm 2, C_max per demo, W workers); RFCL's per demo (each
-    demo's start moved back by --reverse-step-size once its last --window episodes from there pass --threshold);
-    or brownian, reverse curriculum generation (Florensa et al. 2017) grown from the demos' final states"""
-    reverse_step_size: int = 4
-    """per-demo curriculum: env steps a demo's start moves back at a time (RFCL's delta)"""
-    brownian_new: int = 1000
-    """brownian: new starts per round, from random-action rollouts of the good starts (the paper's 1000)"""
-    brownian_old: int = 200
-    """brownian: good starts of earlier rounds added to each round's (the paper's 200)"""
-    brownian_horizon: int = 5
-    """brownian: T_B, random actions per rollout (the paper's 5)"""
-    brownian_noise: float = 1.0
-    """brownian: std of the rollouts' Gaussian actions (normalised actions, clipped to [-1, 1])"""
-    r_min: float = 0.1
-    """brownian: a good start's lowest success rate in its round (Florensa's R_min)"""
-    r_max: float = 0.9
-    """brownian: a good start's highest success rate in its round (Florensa's R_max)"""
-    brownian_round_steps: int = 10_000
-    """brownian: env steps of training per round of starts"""
-    c_max: int = 5
-    """C_max, the number of sections each demo is divided into"""
-    threshold: Optional[float] = None
-    """phi, the average return that moves a worker on, in (0, 1] (default: 0.9 pick, 0.85 stack)"""
-    window: int = 3
-    """n, the number of most recent episodes in its stage that a worker averages"""
-    curriculum_workers: Optional[int] = None
-    """W, logical curriculum workers, each with its own stage, taking turns on the envs (default: the
-    paper's 60; with 60 or more envs, one per env)"""
+    # The curriculum's check period, observation normalisation
     check_every_steps: int = 5120
     """env steps between curriculum checks; t = this / (num_envs * num_steps) iterations, at least 1.
     The paper's t = 120 went with 60 workers; with a few CPU envs that would wait hundreds of
@@ -107,16 +56,6 @@ class Args:
     obs_norm: Literal["auto", "demos", "running"] = "auto"
     """observation normalisation: fixed demo statistics, or running statistics of the run's own rollouts
     (auto: demos when the run uses demos, else running)"""
-    forward_curriculum: bool = False
-    """forward curriculum (RFCL's): normal resets start from a pool of the task's own seeds drawn by priority,
-    the seeds at the edge of what the policy solves first"""
-    start_pool_size: int = 1000
-    """seeds in the forward curriculum's pool"""
-    start_pool_seed: int = 0
-    """first seed of the pool (seeds start-pool-seed .. + start-pool-size - 1; disjoint from the evaluation seeds)"""
-    forward_start: Literal["all_normal", "per_worker"] = "all_normal"
-    """when an env's normal resets draw pool seeds: once every curriculum worker is on normal resets (RFCL's
-    switch), or per env as soon as the worker it runs next is"""
 
     # Behaviour cloning
     bc: bool = True
@@ -168,59 +107,16 @@ class Args:
     min_std: float = 0.1
     """floor on the policy's std (std = min_std + softplus(param), so the gradient never vanishes)"""
 
-    # Evaluation, logging, checkpoints
-    num_eval_envs: Optional[int] = None
-    """parallel evaluation envs (default: 2 on cpu, 100 on gpu)"""
-    eval_every: int = 10
-    """evaluate every this many iterations"""
-    eval_episodes: int = 20
-    """episodes per evaluation during training (seeds disjoint from the final evaluation's)"""
-    final_eval_episodes: int = 100
-    """episodes of the final (and BC-only) evaluation"""
-    eval_stages: bool = False
-    """also evaluate from each curriculum stage's demo states (final-eval-episodes each), at the end and with
-    --evaluate: shows whether the policy still solves what the curriculum taught it"""
-    eval_seed: int = 1_000_000
-    """seed of the first final-evaluation episode (demos use seeds from 0; in-training evaluations from
-    eval-seed + 100000)"""
-    capture_video: bool = False
-    """save evaluation videos (mp4, 256 x 256) under the run folder"""
-    save_every: int = 10
-    """save a checkpoint every this many iterations"""
-    runs_dir: str = "runs"
-    """folder of run folders"""
-    resume: Optional[str] = None
-    """checkpoint to continue training from (keeps its settings; writes to --run-name, a fresh folder if none)"""
-    checkpoint: Optional[str] = None
-    """checkpoint to evaluate (with --evaluate; the policy is rebuilt with its settings)"""
-    evaluate: bool = False
-    """only evaluate --checkpoint for final-eval-episodes episodes"""
-    stop_on_convergence: bool = False
-    """end training at convergence (see summary.json's steps_to_convergence), then run the final evaluation"""
-    debug: bool = False
-    """show Python tracebacks for usage errors"""
-
 
 Args.presets = PPO_PRESETS  # --preset NAME (runs.parse_cli)
-# --help in sections, everyday flags first (runs.parse_cli); the flags keep their names.
-Args.sections = (
-    ("", "", ("preset", "env_id", "num_demos", "seed", "total_timesteps", "sim_backend", "run_name")),
-    ("task", "the task and its training starts",
-     ("control_mode", "goal_thresh", "train_cube_spawn", "train_cube_spawn_when_solved")),
-    ("demos_and_curriculum", "the demos, ACED's reverse curriculum (or another) and the BC warm start",
-     ("demo_path", "aced", "curriculum", "c_max", "threshold", "window", "curriculum_workers", "check_every_steps",
-      "reverse_step_size", "brownian_new", "brownian_old", "brownian_horizon", "brownian_noise", "r_min", "r_max",
-      "brownian_round_steps", "bc", "bc_epochs", "bc_lr", "bc_batch_size", "bc_heldout", "bc_patience")),
-    ("forward_curriculum", "RFCL's forward curriculum over the task's own starts, after the reverse one",
-     ("forward_curriculum", "start_pool_size", "start_pool_seed", "forward_start")),
-    ("learning", "PPO",
-     ("num_envs", "num_steps", "learning_rate", "anneal_lr", "gamma", "gae_lambda", "num_minibatches",
-      "update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef", "max_grad_norm", "target_kl",
-      "min_std", "obs_norm", "torch_deterministic")),
-    ("evaluation_and_runs", "evaluations, logs, checkpoints and run folders",
-     ("stop_on_convergence", "eval_every", "eval_episodes", "final_eval_episodes", "eval_stages", "eval_seed",
-      "num_eval_envs", "capture_video", "save_every", "exp_name", "runs_dir", "resume", "checkpoint", "evaluate",
-      "debug")),
+Args.sections = help_sections(  # --help in sections, everyday flags first; the flags keep their names
+    everyday=("preset", "env_id", "num_demos", "seed", "total_timesteps", "sim_backend", "run_name"),
+    demos=("check_every_steps", "bc", "bc_epochs", "bc_lr", "bc_batch_size", "bc_heldout", "bc_patience"),
+    learning=("num_envs", "num_steps", "learning_rate", "anneal_lr", "gamma", "gae_lambda", "num_minibatches",
+              "update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef", "max_grad_norm",
+              "target_kl", "min_std", "obs_norm", "torch_deterministic"),
+    learning_title="PPO",
+    runs=("exp_name",),
 )
 
 
