@@ -12,7 +12,7 @@ from aced_maniskill.demos import DemoSet, load_demos
 from aced_maniskill.errors import UsageError, flag
 from aced_maniskill.forward_curriculum import ForwardCurriculum, pool_seeds
 from aced_maniskill.per_demo_curriculum import PerDemoCurriculum
-from aced_maniskill.reverse_curriculum import BrownianCurriculum
+from aced_maniskill.reverse_curriculum import BrownianCurriculum, make_expander
 
 # The paper's per-task settings (Appendix A): PPO clip, Adam lr, gradient clipping, threshold phi.
 TASK_DEFAULTS = {
@@ -118,6 +118,17 @@ def reverse_curriculum(curriculum: str, num_envs: int, c_max: int, threshold: fl
         goals = demos.states_at(demos.offsets + demos.num_states - 1)
         return BrownianCurriculum(goals, num_envs, **brownian)
     return CurriculumController(num_envs, c_max, threshold, check_period, window, num_workers=num_workers)
+
+
+def brownian_settings(curriculum: str, env_id: str, sim_backend: str, kwargs: dict, horizon: int, noise: float,
+                      num_new: int, num_old: int, r_min: float, r_max: float, round_steps: int, seed: int) -> Optional[dict]:
+    """reverse_curriculum's `brownian` settings for --curriculum brownian (None for the others): its random-action
+    rollouts run on an env of their own, made here."""
+    if curriculum != "brownian":
+        return None
+    expand = make_expander(env_id, sim_backend, kwargs, horizon, noise, seed=seed + 4241)
+    return dict(expand=expand, num_new=num_new, num_old=num_old, r_min=r_min, r_max=r_max, round_steps=round_steps,
+                seed=seed + 4243)
 
 
 def training_spawn(train_cube_spawn: Optional[float], when_solved: Optional[float]) -> Optional[float]:

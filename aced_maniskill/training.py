@@ -2,8 +2,11 @@
 env, finished episodes credited to their curriculum worker and stage, stages pushed to the envs
 before they reset, switches and milestones in the summary, and the logs of all of it."""
 
+import json
 from collections import defaultdict
-from typing import Optional
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -11,8 +14,35 @@ import torch
 from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
 from aced_maniskill.forward_curriculum import ForwardCurriculum, seed_scores
 from aced_maniskill.reverse_curriculum import BROWNIAN_DEMO
-from aced_maniskill.runs import TRAIN_EVAL_SEED_OFFSET
-from aced_maniskill.vector_envs import VecStep, evaluate
+from aced_maniskill.runs import (TRAIN_EVAL_SEED_OFFSET, describe_changes, note_resume, restore_curricula, set_rng_state,
+                                 write_json)
+from aced_maniskill.vector_envs import VecStep, evaluate, evaluate_from_stages
+
+
+@torch.no_grad()
+def stage_evaluation(eval_envs, policy, demo_path: str, num_demos: Optional[int], c_max: int, episodes: int,
+                     eval_seed: int, fresh_objects: bool = False) -> dict:
+    """Success from each curriculum stage's demo states (`episodes` each), printed as it ends."""
+    results = evaluate_from_stages(eval_envs, policy, demo_path, num_demos, c_max, episodes, eval_seed, fresh_objects)
+    print(f"success from curriculum stages{', objects moved' if fresh_objects else ''}: "
+          + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()), flush=True)
+    return results
+
+
+@torch.no_grad()
+def evaluate_checkpoint(eval_envs, policy, episodes: int, eval_seed: int, run_dir: Path, checkpoint: str,
+                        global_step: int, extra: Optional[dict[str, Callable[[], dict]]] = None) -> dict:
+    """--evaluate: success from the task's own initial states, then each of `extra` (e.g. from_stages: the stage
+    evaluation), printed and written to the run folder's eval.json."""
+    result = evaluate(eval_envs, policy, episodes, eval_seed)
+    # Printed now: the stages after it take several times as long.
+    print(f"success from the task's own initial states: {result['success_rate']:.0%} "
+          f"(n = {result['num_episodes']})", flush=True)
+    for key, run in (extra or {}).items():
+        result[key] = run()
+    print(json.dumps(result, indent=2))
+    write_json(run_dir / "eval.json", dict(result, checkpoint=checkpoint, global_step=global_step))
+    return result
 
 
 @torch.no_grad()
@@ -78,6 +108,19 @@ class EpisodeTracker:
         elif summary.get("forward_curriculum", {}).get("started_at", 0) is None:
             del summary["forward_curriculum"]
         self._summary = summary
+
+    def resume(self, ckpt: dict, args, detail: str = "", **note) -> tuple[int, int, float, dict]:
+        """Continue a checkpoint's run: its curricula (runs.restore_curricula, which compares the checkpoint's
+        settings with `args`), its summary with this resume noted (`note`: extra fields of its entry), its env
+        RNG streams; `detail` goes into the printed line. (global_step, first iteration, seconds so far,
+        changed settings)."""
+        changed = restore_curricula(ckpt, args, self.controller, self.forward)
+        self.summary = dict(ckpt["summary"], args=asdict(args))
+        note_resume(self.summary, args.resume, ckpt["global_step"], changed, **note)
+        set_rng_state(ckpt["rng"], self.envs)
+        print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {ckpt['global_step']}{detail}"
+              f"{describe_changes(changed)}", flush=True)
+        return ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"], changed
 
     def _forward_on(self) -> np.ndarray:
         """Which envs start their normal resets from pool seeds (the stages are read once: a per-env

@@ -56,6 +56,24 @@ def vector(env_id: str, steps: int, workers: int, control_mode: str) -> float:
     return rate
 
 
+def grasp_check(env_id: str, calls: int, control_mode: str) -> tuple[float, float]:
+    """ms per call of the tasks' batched grasp check and of ManiSkill's Panda.is_grasping once per cube,
+    on the same state (a few random steps in)."""
+    env = CpuEnvFactory(env_id, 0, env_kwargs(control_mode))().unwrapped
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    cubes = [env.base_cube, env.top_cube] if hasattr(env, "top_cube") else [env.cube]
+    out = []
+    for check in (lambda: env._grasp_flags(cubes), lambda: [env.agent.is_grasping(c) for c in cubes]):
+        start = time.perf_counter()
+        for _ in range(calls):
+            check()
+        out.append((time.perf_counter() - start) / calls * 1e3)
+    env.close()
+    return out[0], out[1]
+
+
 def main(args: Args):
     print(f"CPU sim, {platform.machine()}, {torch.get_num_threads()} torch threads; {args.steps} steps each")
     for env_id in args.tasks:
@@ -63,6 +81,9 @@ def main(args: Args):
         many = vector(env_id, args.steps, args.workers, args.control_mode)
         print(f"  {env_id:22s} 1 process: {one:7.1f} steps/s   {args.workers} AsyncVectorEnv workers: "
               f"{many:7.1f} steps/s   ratio {many / one:.2f}")
+        batched, per_cube = grasp_check(env_id, 300, args.control_mode)
+        print(f"  {'':22s} grasp check: batched {batched:.2f} ms, ManiSkill's per cube {per_cube:.2f} ms, "
+              f"ratio {per_cube / batched:.2f}")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,6 @@ own initial states; with BC this is the paper's "BC + RL"), `--total-timesteps 0
 `--no-bc --no-aced` (plain PPO, reads no demos). `--checkpoint FILE --evaluate` only evaluates.
 """
 
-import json
 import random
 import time
 from dataclasses import asdict, dataclass
@@ -26,17 +25,15 @@ from aced_maniskill.args import CurriculumArgs, EvaluationArgs, ForwardCurriculu
 from aced_maniskill.bc import behaviour_cloning, mean_nll
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.presets import PPO_PRESETS, describe, record as preset_record
-from aced_maniskill.reverse_curriculum import make_expander
 from aced_maniskill.runs import (
-    StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
-    run_cli, save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
+    StopRequest, converged_at, end_run, make_run_dir, rng_state, run_cli, save_checkpoint, settings_from_checkpoint,
 )
 from aced_maniskill.config import (
-    check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum, spawn_widening, task_defaults,
-    training_spawn,
+    brownian_settings, check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum,
+    spawn_widening, task_defaults, training_spawn,
 )
-from aced_maniskill.training import EpisodeTracker, evaluate_in_training
-from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
+from aced_maniskill.training import EpisodeTracker, evaluate_checkpoint, evaluate_in_training, stage_evaluation
+from aced_maniskill.vector_envs import env_kwargs, evaluate, make_vector_env
 
 
 @dataclass
@@ -271,22 +268,14 @@ def main(args: Args):
     policy = lambda obs: agent.act(obs.to(device))  # noqa: E731  (deterministic: the mean action)
 
     def eval_from_stages() -> dict:
-        results = evaluate_from_stages(eval_envs, policy, str(demo_path), args.num_demos, args.c_max,
-                                       args.final_eval_episodes, args.eval_seed)
-        print("success from curriculum stages: " + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()),
-              flush=True)
-        return results
+        return stage_evaluation(eval_envs, policy, str(demo_path), args.num_demos, args.c_max, args.final_eval_episodes,
+                                args.eval_seed)
 
     if args.evaluate:
         agent.load_state_dict(eval_ckpt["agent"])
-        result = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
-        # Printed now: the stages after it take several times as long.
-        print(f"success from the task's own initial states: {result['success_rate']:.0%} "
-              f"(n = {result['num_episodes']})", flush=True)
-        if args.eval_stages:
-            result["from_stages"] = eval_from_stages()
-        print(json.dumps(result, indent=2))
-        write_json(run_dir / "eval.json", dict(result, checkpoint=args.checkpoint, global_step=eval_ckpt["global_step"]))
+        result = evaluate_checkpoint(eval_envs, policy, args.final_eval_episodes, args.eval_seed, run_dir,
+                                     args.checkpoint, eval_ckpt["global_step"],
+                                     dict(from_stages=eval_from_stages) if args.eval_stages else None)
         eval_envs.close()
         return result
 
@@ -296,12 +285,10 @@ def main(args: Args):
     num_iterations = args.total_timesteps // batch_size
     check_period = max(1, round(args.check_every_steps / batch_size))
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    brownian = None
-    if args.curriculum == "brownian":  # its random-action rollouts run on an env of their own
-        expand = make_expander(args.env_id, args.sim_backend, env_kwargs(args.control_mode, goal_thresh=args.goal_thresh),
-                               args.brownian_horizon, args.brownian_noise, seed=args.seed + 4241)
-        brownian = dict(expand=expand, num_new=args.brownian_new, num_old=args.brownian_old, r_min=args.r_min,
-                        r_max=args.r_max, round_steps=args.brownian_round_steps, seed=args.seed + 4243)
+    brownian = brownian_settings(args.curriculum, args.env_id, args.sim_backend,
+                                 env_kwargs(args.control_mode, goal_thresh=args.goal_thresh), args.brownian_horizon,
+                                 args.brownian_noise, args.brownian_new, args.brownian_old, args.r_min, args.r_max,
+                                 args.brownian_round_steps, args.seed)
     controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
                                     args.curriculum_workers, demos, args.reverse_step_size, brownian) if args.aced else None
     summary = dict(args=asdict(args), preset=preset_record(Args.presets, args.preset),
@@ -339,16 +326,10 @@ def main(args: Args):
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
-        changed = restore_curricula(ckpt, args, controller, forward)
-        global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
-        summary = dict(ckpt["summary"], args=asdict(args))
-        tracker.summary = summary
-        note_resume(summary, args.resume, global_step, changed)
-        set_rng_state(ckpt["rng"], envs)
+        global_step, start_iteration, elapsed_before, _ = tracker.resume(ckpt, args)
+        summary = tracker.summary
         # New episodes from the restored env RNG streams, not the first reset's seeds again.
         next_obs = tracker.reset(seed=None).to(device)
-        print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}"
-              f"{describe_changes(changed)}", flush=True)
     else:
         next_obs = tracker.reset(seed=args.seed).to(device)
 

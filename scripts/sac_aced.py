@@ -12,7 +12,6 @@ initial states only. Success terminations are not bootstrapped; time-limit trunc
 the true final observation.
 """
 
-import json
 import random
 import time
 from dataclasses import asdict, dataclass
@@ -28,22 +27,20 @@ from torch.utils.tensorboard import SummaryWriter
 from aced_maniskill.args import CurriculumArgs, EvaluationArgs, ForwardCurriculumArgs, TaskArgs, help_sections
 from aced_maniskill.bc import behaviour_cloning
 from aced_maniskill.config import (
-    check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum, spawn_widening, task_defaults,
-    training_spawn,
+    brownian_settings, check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum,
+    spawn_widening, task_defaults, training_spawn,
 )
 from aced_maniskill.errors import UsageError
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.presets import SAC_PRESETS, describe, record as preset_record
-from aced_maniskill.reverse_curriculum import make_expander
 from aced_maniskill.goals import (GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_fresh_objects,
                                   require_goal_spec)
 from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
 from aced_maniskill.runs import (
-    StopRequest, converged_at, describe_changes, end_run, make_run_dir, note_resume, restore_curricula, rng_state,
-    run_cli, save_checkpoint, set_rng_state, settings_from_checkpoint, write_json,
+    StopRequest, converged_at, end_run, make_run_dir, rng_state, run_cli, save_checkpoint, settings_from_checkpoint,
 )
-from aced_maniskill.training import EpisodeTracker, evaluate_in_training
-from aced_maniskill.vector_envs import env_kwargs, evaluate, evaluate_from_stages, make_vector_env
+from aced_maniskill.training import EpisodeTracker, evaluate_checkpoint, evaluate_in_training, stage_evaluation
+from aced_maniskill.vector_envs import env_kwargs, evaluate, make_vector_env
 
 
 @dataclass
@@ -488,26 +485,17 @@ def main(args: Args):
     policy = learner.policy
 
     def eval_from_stages(fresh_objects: bool = False) -> dict:
-        results = evaluate_from_stages(eval_envs, policy, str(demo_path), args.num_demos, args.c_max,
-                                       args.final_eval_episodes, args.eval_seed, fresh_objects)
-        print(f"success from curriculum stages{', objects moved' if fresh_objects else ''}: "
-              + " ".join(f"s{s}:{r['success_rate']:.0%}" for s, r in results.items()), flush=True)
-        return results
+        return stage_evaluation(eval_envs, policy, str(demo_path), args.num_demos, args.c_max, args.final_eval_episodes,
+                                args.eval_seed, fresh_objects)
 
     if args.evaluate:
         actor.load_state_dict(eval_ckpt["actor"])
         normalizer.load_state_dict(eval_ckpt["normalizer"])
-        with torch.no_grad():
-            result = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
-            # Printed now: the stages after it take several times as long.
-            print(f"success from the task's own initial states: {result['success_rate']:.0%} "
-                  f"(n = {result['num_episodes']})", flush=True)
-            if args.eval_stages:
-                result["from_stages"] = eval_from_stages()
-            if args.eval_fresh_objects:
-                result["from_stages_fresh_objects"] = eval_from_stages(fresh_objects=True)
-        print(json.dumps(result, indent=2))
-        write_json(run_dir / "eval.json", dict(result, checkpoint=args.checkpoint, global_step=eval_ckpt["global_step"]))
+        extra = dict(from_stages=eval_from_stages) if args.eval_stages else {}
+        if args.eval_fresh_objects:
+            extra["from_stages_fresh_objects"] = lambda: eval_from_stages(fresh_objects=True)
+        result = evaluate_checkpoint(eval_envs, policy, args.final_eval_episodes, args.eval_seed, run_dir,
+                                     args.checkpoint, eval_ckpt["global_step"], extra)
         eval_envs.close()
         return result
 
@@ -516,12 +504,10 @@ def main(args: Args):
     iteration_steps = max(args.num_envs, args.steps_per_iteration // args.num_envs * args.num_envs)
     num_iterations = args.total_timesteps // iteration_steps
     check_period = max(1, round(args.check_every_steps / iteration_steps))
-    brownian = None
-    if args.curriculum == "brownian":  # its random-action rollouts run on an env of their own
-        expand = make_expander(args.env_id, args.sim_backend, env_kwargs(args.control_mode, goal_thresh=args.goal_thresh),
-                               args.brownian_horizon, args.brownian_noise, seed=args.seed + 4241)
-        brownian = dict(expand=expand, num_new=args.brownian_new, num_old=args.brownian_old, r_min=args.r_min,
-                        r_max=args.r_max, round_steps=args.brownian_round_steps, seed=args.seed + 4243)
+    brownian = brownian_settings(args.curriculum, args.env_id, args.sim_backend,
+                                 env_kwargs(args.control_mode, goal_thresh=args.goal_thresh), args.brownian_horizon,
+                                 args.brownian_noise, args.brownian_new, args.brownian_old, args.r_min, args.r_max,
+                                 args.brownian_round_steps, args.seed)
     controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
                                     args.curriculum_workers, demos, args.reverse_step_size, brownian) if args.aced else None
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device)
@@ -562,21 +548,16 @@ def main(args: Args):
 
     if ckpt is not None:
         learner.load_state_dict(ckpt)
-        changed = restore_curricula(ckpt, args, controller, forward)
         if ckpt.get("buffer") is not None:
             rb.load_state_dict(ckpt["buffer"])
             rb.end_episodes()  # the envs start new episodes
         if ckpt.get("offline") is not None:
             offline_rb = ReplayBuffer(ckpt["offline"]["capacity"], obs_dim, action_dim, device)
             offline_rb.load_state_dict(ckpt["offline"])
-        global_step, start_iteration, elapsed_before = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["elapsed"]
-        summary = dict(ckpt["summary"], args=asdict(args))
-        tracker.summary = summary
-        note_resume(summary, args.resume, global_step, changed, buffer_restored=ckpt.get("buffer") is not None)
-        set_rng_state(ckpt["rng"], envs)
-        obs = tracker.reset(seed=None).to(device)
-        print(f"resumed {args.resume} at iteration {ckpt['iteration']}, step {global_step}, "
-              f"replay {len(rb)} transitions{describe_changes(changed)}", flush=True)
+        global_step, start_iteration, elapsed_before, _ = tracker.resume(
+            ckpt, args, detail=f", replay {len(rb)} transitions", buffer_restored=ckpt.get("buffer") is not None)
+        summary = tracker.summary
+        obs = tracker.reset(seed=None).to(device)  # from the restored env RNG streams, not the first seeds again
         if ckpt.get("buffer") is None:
             # Measured on StackCube: a policy trained on an emptied replay forgets its curriculum's late stages.
             print("the checkpoint holds no online replay (saved without --save-buffer): training goes on from an "

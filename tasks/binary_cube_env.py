@@ -8,9 +8,10 @@ import numpy as np
 import sapien
 import torch
 
+from mani_skill.agents.robots.panda.panda import Panda
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
-from mani_skill.utils import sapien_utils
+from mani_skill.utils import common, sapien_utils
 from mani_skill.utils.building import actors
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
@@ -97,7 +98,32 @@ class BinaryCubeEnv(BaseEnv):
         self._contacts_stale[:] = False
 
     def _is_grasping(self, actor) -> torch.Tensor:
-        return self.agent.is_grasping(actor) & ~self._contacts_stale
+        return self._grasp_flags([actor])[0]
+
+    def _grasp_flags(self, actors: list, min_force: float = 0.5, max_angle: float = 85) -> list[torch.Tensor]:
+        """Panda.is_grasping(actor) for each of `actors`, in one batch: both fingers push on it with at least
+        `min_force` N within `max_angle` degrees of their opening direction. The same arithmetic as
+        ManiSkill's, but the fingers' directions are computed once and all the angles in one call: on the CPU
+        sim the check was ~30% of a StackCube step, twice ManiSkill's tiny-tensor overhead for one quaternion
+        column (scripts/benchmark_tasks.py measures the step). Contacts of the step before a reset are masked."""
+        agent = self.agent
+        if type(agent).is_grasping is not Panda.is_grasping:  # another robot: its own rule
+            return [agent.is_grasping(a) & ~self._contacts_stale for a in actors]
+        n = len(actors)
+        forces, directions = [], []
+        for finger, sign in ((agent.finger1_link, 1.0), (agent.finger2_link, -1.0)):
+            forces.append(torch.cat([self.scene.get_pairwise_contact_forces(finger, a) for a in actors]))
+            q = finger.pose.q
+            r, i, j, k = torch.unbind(q, -1)
+            two_s = 2.0 / (q * q).sum(-1)
+            # Column 1 of quaternion_to_matrix (the finger's y axis), term for term.
+            y_axis = torch.stack((two_s * (i * j - k * r), 1 - two_s * (i * i + k * k), two_s * (j * k + i * r)), -1)
+            directions.append((sign * y_axis).repeat(n, 1))
+        force, direction = torch.cat(forces), torch.cat(directions)  # [2 * n * b, 3]: left fingers, then right
+        ok = (torch.linalg.norm(force, axis=1) >= min_force) & (
+            torch.rad2deg(common.compute_angle_between(direction, force)) <= max_angle)
+        left, right = ok.reshape(2, n, -1)
+        return list((left & right) & ~self._contacts_stale)
 
     def _uniform(self, env_idx: torch.Tensor, *shape: int, low: float = 0.0, high: float = 1.0) -> torch.Tensor:
         """[len(env_idx), *shape] uniform draws, each env's from its own episode RNG."""

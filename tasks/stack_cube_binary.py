@@ -103,6 +103,7 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
                                         [(goal, 2 * radius)], SPAWN_HALF_SIZE)
 
     def evaluate(self):
+        is_base_grasped, is_top_grasped = self._grasp_flags([self.base_cube, self.top_cube])
         base_to_goal_dist = torch.linalg.norm(self.base_goal.pose.p - self.base_cube.pose.p, axis=1)
         top_to_goal_dist = torch.linalg.norm(self.top_goal.pose.p - self.top_cube.pose.p, axis=1)
         is_base_placed = base_to_goal_dist <= self.goal_thresh
@@ -111,8 +112,8 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
             "success": is_base_placed & is_top_placed,
             "is_base_placed": is_base_placed,
             "is_top_placed": is_top_placed,
-            "is_base_grasped": self._is_grasping(self.base_cube),
-            "is_top_grasped": self._is_grasping(self.top_cube),
+            "is_base_grasped": is_base_grasped,
+            "is_top_grasped": is_top_grasped,
             "base_to_goal_dist": base_to_goal_dist,
             "top_to_goal_dist": top_to_goal_dist,
         }

@@ -231,6 +231,31 @@ def test_grasp_flags_false_right_after_reset(env_id):
     env.close()
 
 
+def test_batched_grasp_flags_are_maniskills_is_grasping():
+    """The tasks' one-batch grasp check (both cubes' fingers and angles at once) must give Panda.is_grasping's
+    booleans at every step of a stacking episode, grasps included: a wrong finger axis or sign, or a mixed-up
+    cube order in the batch, disagrees on the grasping steps."""
+    from aced_maniskill.expert import StraightLineExpert
+
+    env = make_env("StackCubeBinary-v1")
+    env.reset(seed=3)
+    base = env.unwrapped
+    cubes = [base.base_cube, base.top_cube]
+    expert = StraightLineExpert.for_env(base)
+    expert.reset()
+    seen = torch.zeros(2, dtype=torch.bool)
+    for _ in range(MAX_STEPS["StackCubeBinary-v1"]):
+        _, _, terminated, truncated, _ = env.step(expert.act())
+        fast = base._grasp_flags(cubes)
+        slow = [base.agent.is_grasping(c) & ~base._contacts_stale for c in cubes]
+        assert [bool(f) for f in fast] == [bool(x) for x in slow]
+        seen |= torch.tensor([bool(x) for x in slow])
+        if terminated or truncated:
+            break
+    assert bool(seen[1]), "the expert's episode never grasped the top cube: nothing was compared"
+    env.close()
+
+
 @pytest.mark.parametrize("reward_mode", ["dense", "normalized_dense"])
 @pytest.mark.parametrize("env_id", TASKS)
 def test_dense_reward_modes(env_id, reward_mode):
