@@ -40,6 +40,7 @@ RESUMABLE_FIELDS = RESUME_CHANGEABLE_FIELDS | {
 # checkpoint's others, and --eval-stages starts from the checkpoint's demos unless given others.
 EVALUATION_FIELDS = RESUMABLE_FIELDS | {
     "checkpoint", "evaluate", "eval_seed", "num_eval_envs", "seed", "sim_backend", "torch_threads",
+    "goal_thresh",  # success at another threshold, e.g. the paper's 0.04 m on stacking
 }
 EVALUATION_DEMO_FIELDS = {"demo_path", "num_demos", "c_max"}
 # A resume or an evaluation writes where its command line says (a fresh name if none), never into

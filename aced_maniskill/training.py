@@ -33,7 +33,7 @@ def stage_evaluation(eval_envs, policy, demo_path: str, num_demos: Optional[int]
 def evaluate_checkpoint(eval_envs, policy, episodes: int, eval_seed: int, run_dir: Path, checkpoint: str,
                         global_step: int, extra: Optional[dict[str, Callable[[], dict]]] = None) -> dict:
     """--evaluate: success from the task's own initial states, then each of `extra` (e.g. from_stages: the stage
-    evaluation), printed and written to the run folder's eval.json."""
+    evaluation), printed and written to the run folder's eval.json with the success threshold it used."""
     result = evaluate(eval_envs, policy, episodes, eval_seed)
     # Printed now: the stages after it take several times as long.
     print(f"success from the task's own initial states: {result['success_rate']:.0%} "
@@ -41,7 +41,8 @@ def evaluate_checkpoint(eval_envs, policy, episodes: int, eval_seed: int, run_di
     for key, run in (extra or {}).items():
         result[key] = run()
     print(json.dumps(result, indent=2))
-    write_json(run_dir / "eval.json", dict(result, checkpoint=checkpoint, global_step=global_step))
+    write_json(run_dir / "eval.json", dict(result, checkpoint=checkpoint, global_step=global_step,
+                                           goal_thresh=eval_envs.task_attr("goal_thresh")))
     return result
 
 

@@ -135,10 +135,12 @@ def test_smoke_runs_of_each_algorithm_and_task(algo, which, pick_demos, stack_de
     if (algo, which) == ("sac", "stack"):
         # --evaluate rebuilds the policy from the checkpoint's settings (algo, env, --hidden 32 32) and
         # starts --eval-stages from its demos and C_max 3, none of it repeated on the command line.
+        # --goal-thresh: the same policy judged at another success threshold (the paper's 0.04 m on stacking).
         log = train("sac_aced", "--checkpoint", run / "checkpoint.pt", "--evaluate", "--eval-stages",
-                    "--runs-dir", tmp_path, "--run-name", "ev", "--final-eval-episodes", 1, "--num-eval-envs", 1)
+                    "--runs-dir", tmp_path, "--run-name", "ev", "--final-eval-episodes", 1, "--num-eval-envs", 1,
+                    "--goal-thresh", 0.04)
         result = json.loads((tmp_path / "ev" / "eval.json").read_text())
-        assert result["global_step"] == 256 and result["num_episodes"] == 1
+        assert result["global_step"] == 256 and result["num_episodes"] == 1 and result["goal_thresh"] == 0.04
         own = f"success from the task's own initial states: {result['success_rate']:.0%} (n = 1)"
         assert own in log and log.index(own) < log.index("success from curriculum stages")
         assert sorted(result["from_stages"]) == ["1", "2", "3"] and "generating the default demos" not in log
