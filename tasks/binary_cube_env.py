@@ -102,10 +102,9 @@ class BinaryCubeEnv(BaseEnv):
 
     def _grasp_flags(self, actors: list, min_force: float = 0.5, max_angle: float = 85) -> list[torch.Tensor]:
         """Panda.is_grasping(actor) for each of `actors`, in one batch: both fingers push on it with at least
-        `min_force` N within `max_angle` degrees of their opening direction. The same arithmetic as
-        ManiSkill's, but the fingers' directions are computed once and all the angles in one call: on the CPU
-        sim the check was ~30% of a StackCube step, twice ManiSkill's tiny-tensor overhead for one quaternion
-        column (scripts/benchmark_tasks.py measures the step). Contacts of the step before a reset are masked."""
+        `min_force` N within `max_angle` degrees of their opening direction. ManiSkill's arithmetic, with the
+        fingers' axes computed once and every angle in one call (per cube it was ~30% of a CPU StackCube step;
+        scripts/benchmark_tasks.py prints the ratio). Contacts of the step before a reset are masked."""
         agent = self.agent
         if type(agent).is_grasping is not Panda.is_grasping:  # another robot: its own rule
             return [agent.is_grasping(a) & ~self._contacts_stale for a in actors]
