@@ -5,6 +5,7 @@ the minutes that many small-batch epochs took, and stop before the std collapses
 training pairs.
 """
 
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
@@ -88,3 +89,25 @@ def behaviour_cloning(
 @torch.no_grad()
 def mean_nll(log_prob: Callable, obs: torch.Tensor, actions: torch.Tensor) -> float:
     return float(-log_prob(obs, actions).mean())
+
+
+def warm_start(log_prob: Callable, params, obs: torch.Tensor, actions: torch.Tensor, epochs: int, lr: float,
+               batch_size: int, heldout: float, patience: int, writer, evaluate_policy: Callable[[], dict]) -> tuple[dict, dict]:
+    """BC before RL (ppo_aced.py): the clone, its NLLs logged per epoch, then `evaluate_policy()`. Returns the
+    summary's `bc` record and the evaluation."""
+    nll_before = mean_nll(log_prob, obs, actions)
+    start = time.time()
+    bc = behaviour_cloning(
+        log_prob, params, obs, actions, epochs, lr, batch_size, heldout, patience,
+        on_epoch=lambda e, nll, held: (writer.add_scalar("bc/nll", nll, e), writer.add_scalar("bc/heldout_nll", held, e)),
+    )
+    seconds = time.time() - start
+    result = evaluate_policy()
+    record = dict(nll_before=nll_before, nll_after=bc.train_nll[bc.best_epoch],
+                  heldout_nll=bc.heldout_nll[bc.best_epoch] if bc.heldout_nll else None,
+                  epochs=bc.epochs, best_epoch=bc.best_epoch, seconds=seconds, **result)
+    writer.add_scalar("bc/eval_success_rate", result["success_rate"], 0)
+    print(f"BC: NLL {nll_before:.3f} -> {record['nll_after']:.3f} (held out: {record['heldout_nll']}), "
+          f"epoch {bc.best_epoch + 1} of {bc.epochs} kept, {seconds:.1f} s; success {result['success_rate']:.0%} "
+          f"on {result['num_episodes']} episodes from the true initial states", flush=True)
+    return record, result

@@ -211,3 +211,13 @@ class HindsightRelabeller:
         rewards[rows], terminated[rows] = success.to(rewards.dtype), success
         batch.update(obs=obs, next_obs=next_obs, rewards=rewards, terminated=terminated, relabelled=chosen)
         return batch
+
+
+def hindsight_relabeller(env_id: str, obs_columns, goal_thresh: float, ratio: float,
+                         per_object: bool) -> Optional[HindsightRelabeller]:
+    """HER for the task's goal layout at `ratio` (None at 0); `per_object`: each object's goal from its own later
+    position instead of the task's goal shape."""
+    if not ratio:
+        return None
+    layout = GoalLayout(goal_spec(env_id), obs_columns, goal_thresh)
+    return HindsightRelabeller(layout.per_object() if per_object else layout, ratio)

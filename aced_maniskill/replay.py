@@ -188,6 +188,26 @@ class ReplayBuffer:
             self.env_step = episodes["env_step"].to(self.device)
 
 
+def demo_buffer(transitions: dict, lengths: Sequence[int], device, episodes: bool) -> ReplayBuffer:
+    """The fixed buffer of the demo transitions; with `episodes`, with the episode records HER relabels from."""
+    if episodes:
+        return ReplayBuffer.from_episodes(transitions, lengths, device, demo=True)
+    return ReplayBuffer.from_transitions(transitions, device, demo=True)
+
+
+def restore_replay(ckpt: dict, online: ReplayBuffer, offline: Optional[ReplayBuffer]) -> tuple[ReplayBuffer, Optional[ReplayBuffer]]:
+    """(online, offline) replay of a resumed run: the checkpoint's saved buffers where it holds them (the online one
+    with `--save-buffer`, the offline one once it holds the kept curriculum replay), the fresh ones otherwise."""
+    if ckpt.get("buffer") is not None:
+        online.load_state_dict(ckpt["buffer"])
+        online.end_episodes()  # the envs start new episodes
+    if ckpt.get("offline") is not None:
+        obs_dim, action_dim = online.data["obs"].shape[1], online.data["actions"].shape[1]
+        offline = ReplayBuffer(ckpt["offline"]["capacity"], obs_dim, action_dim, online.device)
+        offline.load_state_dict(ckpt["offline"])
+    return online, offline
+
+
 def keep_replay(online: ReplayBuffer, demos: Optional[ReplayBuffer]) -> ReplayBuffer:
     """RFCL's second stage: the online transitions so far, with the demo transitions, as one fixed
     offline buffer (sampled uniformly, so the demos keep their share of it, not of each batch)."""

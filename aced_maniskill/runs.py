@@ -238,6 +238,13 @@ def settings_from_checkpoint(cli, keys: tuple):
     return cli, None
 
 
+def seed_everything(seed: int) -> None:
+    """Python's, numpy's and torch's global RNGs from the run's seed (the envs get theirs at their first reset)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
 def rng_state(envs=None) -> dict:
     state = dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), python=random.getstate(),
                  cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None)

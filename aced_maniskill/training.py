@@ -14,9 +14,39 @@ import torch
 from aced_maniskill.curriculum import NORMAL_STAGE, CurriculumController
 from aced_maniskill.forward_curriculum import ForwardCurriculum, seed_scores
 from aced_maniskill.reverse_curriculum import BROWNIAN_DEMO
-from aced_maniskill.runs import (TRAIN_EVAL_SEED_OFFSET, describe_changes, note_resume, restore_curricula, set_rng_state,
-                                 write_json)
+from aced_maniskill.runs import (TRAIN_EVAL_SEED_OFFSET, describe_changes, end_run, note_resume, restore_curricula,
+                                 set_rng_state, write_json)
 from aced_maniskill.vector_envs import VecStep, evaluate, evaluate_from_stages
+
+
+def open_writer(run_dir: Path, settings: dict):
+    """The run's TensorBoard writer, with the run's settings as its first text entry."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in settings.items()))
+    return writer
+
+
+def new_summary(settings: dict, preset: Optional[dict], algo: str, demo_path, demos, obs_normalization: str,
+                check_period: int, goal_thresh: float, **extra) -> dict:
+    """summary.json's fields at a run's start, the same for both trainers (`extra`: a trainer's own)."""
+    return dict(args=settings, preset=preset, algo=algo, demo_path=str(demo_path) if demos else None,
+                num_demos=demos.num_demos if demos else 0, obs_normalization=obs_normalization,
+                check_period=check_period, goal_thresh=goal_thresh, evals=[], bc=None, **extra)
+
+
+def finish_run(run_dir: Path, summary: dict, save: Callable[[], None], global_step: int, elapsed: Callable[[], float],
+               controller, interrupted: Optional[str], final_eval: Callable[[], tuple], writer) -> dict:
+    """A run's end. Stopped by a signal: the checkpoint and a summary marked interrupted, which keep what the
+    iterations since the last checkpoint learned. Otherwise `final_eval()` -> (final, from stages or None) first."""
+    stage_counts = controller.stage_counts() if controller else {}
+    if interrupted:
+        return end_run(run_dir, summary, save, global_step, elapsed(), stage_counts, interrupted=interrupted)
+    with torch.no_grad():
+        final, from_stages = final_eval()
+    writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
+    return end_run(run_dir, summary, save, global_step, elapsed(), stage_counts, final, from_stages)
 
 
 @torch.no_grad()
@@ -247,8 +277,10 @@ class EpisodeTracker:
             entry = self.controller.step_round(global_step)
             if entry is not None:
                 self.summary.setdefault("reverse_curriculum", []).append(entry)
+                far = (f", good starts {entry['good_goal_dist']:.3f} m from the goal" if entry.get("good_goal_dist")
+                       is not None else "")
                 print(f"reverse curriculum round {entry['round']}: {entry['good']} of {entry['starts']} starts good "
-                      f"(success {entry['success_rate']:.0%}), {entry['old_pool']} good so far", flush=True)
+                      f"(success {entry['success_rate']:.0%}), {entry['old_pool']} good so far{far}", flush=True)
             self._push_frontier()
         if self.controller is not None:
             switches = self.controller.end_iteration()

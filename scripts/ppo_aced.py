@@ -7,7 +7,6 @@ own initial states; with BC this is the paper's "BC + RL"), `--total-timesteps 0
 `--no-bc --no-aced` (plain PPO, reads no demos). `--checkpoint FILE --evaluate` only evaluates.
 """
 
-import random
 import time
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal, Optional
@@ -18,21 +17,21 @@ import tyro
 from torch import nn
 from torch.distributions.normal import Normal
 from torch.nn import functional as F
-from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.advantages import compute_gae
 from aced_maniskill.args import CurriculumArgs, EvaluationArgs, ForwardCurriculumArgs, TaskArgs, help_sections
-from aced_maniskill.bc import behaviour_cloning, mean_nll
+from aced_maniskill.bc import warm_start
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.presets import PPO_PRESETS, describe, record as preset_record
 from aced_maniskill.runs import (
-    StopRequest, converged_at, end_run, make_run_dir, rng_state, run_cli, save_checkpoint, settings_from_checkpoint,
+    StopRequest, converged_at, make_run_dir, rng_state, run_cli, save_checkpoint, seed_everything, settings_from_checkpoint,
 )
 from aced_maniskill.config import (
     brownian_settings, check_args, curriculum_workers, forward_curriculum, load_run_demos, reverse_curriculum,
     spawn_widening, task_defaults, training_spawn,
 )
-from aced_maniskill.training import EpisodeTracker, evaluate_checkpoint, evaluate_in_training, stage_evaluation
+from aced_maniskill.training import (EpisodeTracker, evaluate_checkpoint, evaluate_in_training, finish_run, new_summary,
+                                    open_writer, stage_evaluation)
 from aced_maniskill.vector_envs import env_kwargs, evaluate, make_vector_env
 
 
@@ -246,9 +245,7 @@ def main(args: Args):
     forward = forward_curriculum(args.forward_curriculum and not args.evaluate, args.start_pool_seed, args.start_pool_size,
                                  args.seed, args.eval_seed, args.final_eval_episodes, args.eval_episodes)
     run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    seed_everything(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if args.sim_backend == "gpu" else "cpu")
 
@@ -279,8 +276,7 @@ def main(args: Args):
         eval_envs.close()
         return result
 
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    writer = open_writer(run_dir, vars(args))
     batch_size = args.num_envs * args.num_steps
     num_iterations = args.total_timesteps // batch_size
     check_period = max(1, round(args.check_every_steps / batch_size))
@@ -291,31 +287,15 @@ def main(args: Args):
                                  args.brownian_round_steps, args.seed)
     controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
                                     args.curriculum_workers, demos, args.reverse_step_size, brownian) if args.aced else None
-    summary = dict(args=asdict(args), preset=preset_record(Args.presets, args.preset),
-                   algo="ppo", demo_path=str(demo_path) if demos else None,
-                   num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
-                   goal_thresh=eval_envs.task_attr("goal_thresh"),
-                   evals=[], bc=None)
+    summary = new_summary(asdict(args), preset_record(Args.presets, args.preset), "ppo", demo_path, demos, obs_norm,
+                          check_period, eval_envs.task_attr("goal_thresh"))
     global_step, start_iteration, elapsed_before = 0, 1, 0.0
 
     if use_bc:
-        demo_obs, demo_actions = demos.bc_pairs()
-        nll_before = mean_nll(agent.log_prob, demo_obs, demo_actions)
-        bc_start = time.time()
-        bc = behaviour_cloning(
-            agent.log_prob, list(agent.actor_mean.parameters()) + [agent.actor_std_param], demo_obs, demo_actions,
-            args.bc_epochs, args.bc_lr, args.bc_batch_size, args.bc_heldout, args.bc_patience,
-            on_epoch=lambda e, nll, held: (writer.add_scalar("bc/nll", nll, e), writer.add_scalar("bc/heldout_nll", held, e)),
-        )
-        bc_seconds = time.time() - bc_start
-        bc_eval = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
-        summary["bc"] = dict(nll_before=nll_before, nll_after=bc.train_nll[bc.best_epoch],
-                             heldout_nll=bc.heldout_nll[bc.best_epoch] if bc.heldout_nll else None,
-                             epochs=bc.epochs, best_epoch=bc.best_epoch, seconds=bc_seconds, **bc_eval)
-        writer.add_scalar("bc/eval_success_rate", bc_eval["success_rate"], 0)
-        print(f"BC: NLL {nll_before:.3f} -> {summary['bc']['nll_after']:.3f} (held out: {summary['bc']['heldout_nll']}), "
-              f"epoch {bc.best_epoch + 1} of {bc.epochs} kept, {bc_seconds:.1f} s; success {bc_eval['success_rate']:.0%} "
-              f"on {args.final_eval_episodes} episodes from the true initial states", flush=True)
+        summary["bc"], bc_eval = warm_start(
+            agent.log_prob, list(agent.actor_mean.parameters()) + [agent.actor_std_param], *demos.bc_pairs(),
+            args.bc_epochs, args.bc_lr, args.bc_batch_size, args.bc_heldout, args.bc_patience, writer,
+            lambda: evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed))
 
     envs = make_env(args, args.num_envs, args.seed, train=True)
     if args.aced:
@@ -415,19 +395,14 @@ def main(args: Args):
             if stop.requested:
                 break
 
-        stage_counts = controller.stage_counts() if controller else {}
-        if stop.requested:
-            # Save what the iterations since the last checkpoint learned; the summary says it stopped early.
-            end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts,
-                    interrupted=stop.requested)
-        else:
-            with torch.no_grad():
-                # No RL step since BC (a BC-only run): the policy and the seeds are the BC evaluation's.
-                final = (bc_eval if use_bc and global_step == 0
-                         else evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed))
-                from_stages = eval_from_stages() if args.eval_stages else None
-            writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
-            end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts, final, from_stages)
+        def final_eval():
+            # No RL step since BC (a BC-only run): the policy and the seeds are the BC evaluation's.
+            final = (bc_eval if use_bc and global_step == 0
+                     else evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed))
+            return final, eval_from_stages() if args.eval_stages else None
+
+        finish_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed, controller, stop.requested,
+                   final_eval, writer)
     envs.close()
     eval_envs.close()
     writer.close()

@@ -12,7 +12,6 @@ initial states only. Success terminations are not bootstrapped; time-limit trunc
 the true final observation.
 """
 
-import random
 import time
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal, Optional
@@ -22,7 +21,6 @@ import torch
 import tyro
 from torch import nn
 from torch.nn import functional as F
-from torch.utils.tensorboard import SummaryWriter
 
 from aced_maniskill.args import CurriculumArgs, EvaluationArgs, ForwardCurriculumArgs, TaskArgs, help_sections
 from aced_maniskill.bc import behaviour_cloning
@@ -33,13 +31,13 @@ from aced_maniskill.config import (
 from aced_maniskill.errors import UsageError
 from aced_maniskill.normalization import ObsNormalizer
 from aced_maniskill.presets import SAC_PRESETS, describe, record as preset_record
-from aced_maniskill.goals import (GoalLayout, HindsightRelabeller, goal_spec, require_fresh_goals, require_fresh_objects,
-                                  require_goal_spec)
-from aced_maniskill.replay import ReplayBuffer, keep_replay, sample_mixed
+from aced_maniskill.goals import hindsight_relabeller, require_fresh_goals, require_fresh_objects, require_goal_spec
+from aced_maniskill.replay import ReplayBuffer, demo_buffer, keep_replay, restore_replay, sample_mixed
 from aced_maniskill.runs import (
-    StopRequest, converged_at, end_run, make_run_dir, rng_state, run_cli, save_checkpoint, settings_from_checkpoint,
+    StopRequest, converged_at, make_run_dir, rng_state, run_cli, save_checkpoint, seed_everything, settings_from_checkpoint,
 )
-from aced_maniskill.training import EpisodeTracker, evaluate_checkpoint, evaluate_in_training, stage_evaluation
+from aced_maniskill.training import (EpisodeTracker, evaluate_checkpoint, evaluate_in_training, finish_run, new_summary,
+                                    open_writer, stage_evaluation)
 from aced_maniskill.vector_envs import env_kwargs, evaluate, make_vector_env
 
 
@@ -461,9 +459,7 @@ def main(args: Args):
     forward = forward_curriculum(args.forward_curriculum and not args.evaluate, args.start_pool_seed, args.start_pool_size,
                                  args.seed, args.eval_seed, args.final_eval_episodes, args.eval_episodes)
     run_dir = make_run_dir(args.runs_dir, args.run_name, resuming=ckpt is not None)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    seed_everything(args.seed)
     torch.set_num_threads(args.torch_threads)
     device = torch.device("cuda" if args.sim_backend == "gpu" else "cpu")
     sac = args.algo == "sac"
@@ -499,8 +495,7 @@ def main(args: Args):
         eval_envs.close()
         return result
 
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    writer = open_writer(run_dir, vars(args))
     iteration_steps = max(args.num_envs, args.steps_per_iteration // args.num_envs * args.num_envs)
     num_iterations = args.total_timesteps // iteration_steps
     check_period = max(1, round(args.check_every_steps / iteration_steps))
@@ -512,19 +507,13 @@ def main(args: Args):
                                     args.curriculum_workers, demos, args.reverse_step_size, brownian) if args.aced else None
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device)
     # The fixed part of every batch: the demo transitions, joined by the curriculum's with --keep-curriculum-replay.
-    offline_rb = None
-    if args.demo_replay:
-        offline_rb = (ReplayBuffer.from_episodes(demos.transitions(), (demos.num_states - 1).tolist(), device, demo=True)
-                      if args.her_demos else ReplayBuffer.from_transitions(demos.transitions(), device, demo=True))
-    relabel = None
-    if args.her_ratio:
-        layout = GoalLayout(goal_spec(args.env_id), eval_envs.obs_columns(), eval_envs.task_attr("goal_thresh"))
-        relabel = HindsightRelabeller(layout.per_object() if args.her_goals == "per-object" else layout, args.her_ratio)
-    summary = dict(args=asdict(args), preset=preset_record(Args.presets, args.preset),
-                   algo=args.algo, demo_path=str(demo_path) if demos else None,
-                   num_demos=demos.num_demos if demos else 0, obs_normalization=obs_norm, check_period=check_period,
-                   goal_thresh=eval_envs.task_attr("goal_thresh"),
-                   demo_transitions=len(offline_rb) if offline_rb else 0, evals=[], bc=None, kept_replay=None)
+    offline_rb = (demo_buffer(demos.transitions(), (demos.num_states - 1).tolist(), device, episodes=args.her_demos)
+                  if args.demo_replay else None)
+    relabel = hindsight_relabeller(args.env_id, eval_envs.obs_columns(), eval_envs.task_attr("goal_thresh"),
+                                   args.her_ratio, per_object=args.her_goals == "per-object")
+    summary = new_summary(asdict(args), preset_record(Args.presets, args.preset), args.algo, demo_path, demos, obs_norm,
+                          check_period, eval_envs.task_attr("goal_thresh"),
+                          demo_transitions=len(offline_rb) if offline_rb else 0, kept_replay=None)
     global_step, start_iteration, elapsed_before = 0, 1, 0.0
 
     if args.bc_epochs and ckpt is None:
@@ -548,12 +537,7 @@ def main(args: Args):
 
     if ckpt is not None:
         learner.load_state_dict(ckpt)
-        if ckpt.get("buffer") is not None:
-            rb.load_state_dict(ckpt["buffer"])
-            rb.end_episodes()  # the envs start new episodes
-        if ckpt.get("offline") is not None:
-            offline_rb = ReplayBuffer(ckpt["offline"]["capacity"], obs_dim, action_dim, device)
-            offline_rb.load_state_dict(ckpt["offline"])
+        rb, offline_rb = restore_replay(ckpt, rb, offline_rb)
         global_step, start_iteration, elapsed_before, _ = tracker.resume(
             ckpt, args, detail=f", replay {len(rb)} transitions", buffer_restored=ckpt.get("buffer") is not None)
         summary = tracker.summary
@@ -650,20 +634,16 @@ def main(args: Args):
             if stop.requested:
                 break
 
-        stage_counts = controller.stage_counts() if controller else {}
-        if stop.requested:
-            # Save what the iterations since the last checkpoint learned; the summary says it stopped early.
-            end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts,
-                    interrupted=stop.requested)
-        else:
-            with torch.no_grad():
-                final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
-                from_stages = eval_from_stages() if args.eval_stages else None
-                if args.eval_fresh_objects:
-                    summary["final_eval_from_stages_fresh_objects"] = eval_from_stages(fresh_objects=True)
-            writer.add_scalar("eval/final_success_rate", final["success_rate"], global_step)
+        def final_eval():
+            final = evaluate(eval_envs, policy, args.final_eval_episodes, args.eval_seed)
+            from_stages = eval_from_stages() if args.eval_stages else None
+            if args.eval_fresh_objects:
+                summary["final_eval_from_stages_fresh_objects"] = eval_from_stages(fresh_objects=True)
             summary["num_updates"] = learner.num_updates
-            end_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed(), stage_counts, final, from_stages)
+            return final, from_stages
+
+        finish_run(run_dir, summary, lambda: checkpoint(iteration), global_step, elapsed, controller, stop.requested,
+                   final_eval, writer)
     envs.close()
     eval_envs.close()
     writer.close()
