@@ -128,7 +128,7 @@ def brownian_settings(curriculum: str, env_id: str, sim_backend: str, kwargs: di
         return None
     expand = make_expander(env_id, sim_backend, kwargs, horizon, noise, seed=seed + 4241)
     return dict(expand=expand, num_new=num_new, num_old=num_old, r_min=r_min, r_max=r_max, round_steps=round_steps,
-                seed=seed + 4243)
+                seed=seed + 4243, goal_pairs=expand.goal_pairs)
 
 
 def training_spawn(train_cube_spawn: Optional[float], when_solved: Optional[float]) -> Optional[float]:

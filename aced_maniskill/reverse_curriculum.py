@@ -34,6 +34,14 @@ def select_good_starts(successes: np.ndarray, episodes: np.ndarray, r_min: float
     return (episodes > 0) & (rate >= r_min) & (rate <= r_max)
 
 
+def goal_distance(states: dict, pairs) -> np.ndarray:
+    """[M] how far each start is from the goal: the mean over the task's (object, goal site) actor pairs of the
+    distance between their positions (an actor's state row starts with its position)."""
+    actors = states["actors"]
+    dist = [torch.linalg.norm(actors[obj][:, :3].double() - actors[goal][:, :3].double(), dim=1) for obj, goal in pairs]
+    return torch.stack(dist).mean(0).numpy()
+
+
 def state_count(states: dict) -> int:
     return tree.shape(states, first_only=True)[0]
 
@@ -78,17 +86,19 @@ class BrownianCurriculum:
     """The start sets of reverse curriculum generation and its rounds, with the controller's interface for a
     training loop: every env is in the curriculum stage (stage 1) from the start set, always. `expand` is
     called with (good starts, num_new, rng) at each round's start and returns the new states (`make_expander`:
-    brownian_rollouts on an env of the run's); rng is the curriculum's own, checkpointed with it."""
+    brownian_rollouts on an env of the run's); rng is the curriculum's own, checkpointed with it. `goal_pairs`
+    (the task's `object_goal_actors`) adds to each round's entry how far its starts have grown from the goal."""
 
     c_max = 1
     per_demo = False
     brownian = True
 
     def __init__(self, goal_states: dict, num_envs: int, expand: Optional[Callable] = None, num_new: int = 1000,
-                 num_old: int = 200, r_min: float = 0.1, r_max: float = 0.9, round_steps: int = 10_000, seed: int = 0):
+                 num_old: int = 200, r_min: float = 0.1, r_max: float = 0.9, round_steps: int = 10_000, seed: int = 0,
+                 goal_pairs=None):
         if not 0 <= r_min < r_max <= 1:
             raise ValueError(f"need 0 <= R_min < R_max <= 1, got {r_min} and {r_max}")
-        self.num_envs, self.expand = num_envs, expand
+        self.num_envs, self.expand, self.goal_pairs = num_envs, expand, goal_pairs
         self.num_new, self.num_old, self.r_min, self.r_max, self.round_steps = num_new, num_old, r_min, r_max, round_steps
         self.rng = np.random.default_rng(seed)
         self.good = common.to_cpu_tensor(goal_states)
@@ -120,6 +130,10 @@ class BrownianCurriculum:
         good = select_good_starts(self.successes, self.episodes, self.r_min, self.r_max)
         entry = dict(round=self.round, step=global_step, starts=len(good), played=int((self.episodes > 0).sum()),
                      good=int(good.sum()), success_rate=float(self.successes.sum() / max(1, self.episodes.sum())))
+        if self.goal_pairs:  # the round's starts, and the good ones, in mean object-to-goal distance (m)
+            dist = goal_distance(self.starts, self.goal_pairs)
+            entry["starts_goal_dist"] = float(dist.mean())
+            entry["good_goal_dist"] = float(dist[good].mean()) if good.any() else None
         if good.any():
             idx = torch.as_tensor(np.flatnonzero(good))
             self.good = tree.slice(self.starts, idx)
@@ -204,4 +218,5 @@ def make_expander(env_id: str, sim_backend: str, kwargs: dict, horizon: int, noi
         return brownian_rollouts(env.unwrapped, good, num_new, horizon, noise, rng)[0]
 
     expand.env = env
+    expand.goal_pairs = getattr(env.unwrapped, "object_goal_actors", None)
     return expand

@@ -42,6 +42,7 @@ class PickCubeBinaryEnv(BinaryCubeEnv):
     # Contact-based observation leaves: stale until a sim step after a reset.
     contact_obs = ("extra/is_grasped",)
     goal_spec = GoalSpec(achieved=("extra/obj_pose",), desired=("extra/goal_pos",), to_goal=("extra/obj_to_goal_pos",))
+    object_goal_actors = (("cube", "goal_site"),)  # (object, its goal site) by state-dict actor name
     max_goal_height = 0.3
     # Probability that the goal lies on the table rather than in the air.
     goal_on_table_prob = 0.5

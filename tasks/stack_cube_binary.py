@@ -46,6 +46,7 @@ class StackCubeBinaryEnv(BinaryCubeEnv):
     goal_spec = GoalSpec(achieved=("extra/base_pose", "extra/top_pose"), desired=("extra/base_goal_pos", "extra/top_goal_pos"),
                          to_goal=("extra/base_to_goal_pos", "extra/top_to_goal_pos"),
                          offsets=((0.0, 0.0, 0.0), (0.0, 0.0, 2 * CUBE_HALF_SIZE)))
+    object_goal_actors = (("base_cube", "base_goal"), ("top_cube", "top_goal"))  # by state-dict actor name
 
     def _load_scene(self, options: dict):
         self._load_table()

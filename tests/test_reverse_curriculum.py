@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from aced_maniskill.demos import load_demos
-from aced_maniskill.reverse_curriculum import BROWNIAN_DEMO, BrownianCurriculum, brownian_rollouts, select_good_starts, state_count
+from aced_maniskill.reverse_curriculum import (BROWNIAN_DEMO, BrownianCurriculum, brownian_rollouts, goal_distance,
+                                              select_good_starts, state_count)
 from conftest import SAC_SMOKE, assert_state_equal, curriculum_env, leaves, make_env, train, usage_error
 from mani_skill.utils import tree
 
@@ -84,6 +85,26 @@ def test_a_round_keeps_its_good_starts_grows_the_pool_and_resumes_exactly():
         BrownianCurriculum(goals, num_envs=1, r_min=0.9, r_max=0.1)
 
 
+def test_a_rounds_entry_says_how_far_its_good_starts_are_from_the_goal():
+    def actor(xyz):  # state rows: position, quaternion, velocities; the quaternion is a decoy for a wrong slice
+        rows = torch.zeros(len(xyz), 13)
+        rows[:, :3], rows[:, 3:7] = torch.tensor(xyz), torch.tensor([5.0, 5.0, 5.0, 5.0])
+        return rows
+    cube = [[0.1, 0, 0], [0, 0.2, 0], [0, 0, 0.4], [0.3, 0.4, 0]]  # 0.1, 0.2, 0.4, 0.5 m from a goal at the origin
+    starts = {"actors": {"cube": actor(cube), "goal_site": actor([[0, 0, 0]] * 4)}}
+    pairs = (("cube", "goal_site"),)
+    np.testing.assert_allclose(goal_distance(starts, pairs), [0.1, 0.2, 0.4, 0.5], rtol=1e-6)
+    run = BrownianCurriculum(tree.slice(starts, slice(0, 1)), num_envs=1, expand=lambda good, n, rng: starts,
+                             num_new=4, num_old=0, round_steps=10, goal_pairs=pairs)
+    run.begin_round(0)
+    for i, wins in enumerate([[1, 1], [1, 0], [0, 0], [0, 1]]):  # rates 1, 1/2, 0, 1/2: starts 1 and 3 are good
+        for w in wins:
+            run.record_start(i, bool(w))
+    entry = run.step_round(10)
+    assert entry["good"] == 2
+    assert entry["good_goal_dist"] == pytest.approx((0.2 + 0.5) / 2) and entry["starts_goal_dist"] == pytest.approx(0.3)
+
+
 def test_the_hook_draws_from_the_start_set_by_each_envs_episode_rng(pick_demos, monkeypatch):
     from test_tasks import reseed_torch_at_every_reset
 
@@ -111,6 +132,7 @@ def test_sac_trains_on_brownian_rounds(pick_demos, tmp_path):
     summary = json.loads((tmp_path / "br" / "summary.json").read_text())
     rounds = summary["reverse_curriculum"]
     assert [r["round"] for r in rounds] == [1, 2, 3] and all(r["starts"] == 16 for r in rounds)
+    assert all(0 < r["starts_goal_dist"] < 1 for r in rounds)  # the task names its cube and goal site
     assert "reverse curriculum round 1:" in log and summary["episodes_per_stage"].get("1", 0) > 0
 
 
