@@ -44,7 +44,7 @@ def test_ctrl_c_outside_the_training_loop_is_one_line_and_exit_130(pick_demos, t
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ppo_aced, "behaviour_cloning", interrupted)
+    monkeypatch.setattr(ppo_aced, "warm_start", interrupted)  # the BC warm start
     monkeypatch.setattr(sys, "argv", ["ppo_aced.py", "--demo-path", str(pick_demos[0]), "--runs-dir", str(tmp_path),
                                       "--num-eval-envs", "1", "--bc-epochs", "1"])
     with pytest.raises(SystemExit) as info:
