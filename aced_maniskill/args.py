@@ -69,6 +69,9 @@ class CurriculumArgs:
     curriculum_workers: Optional[int] = None
     """W, logical curriculum workers, each with its own stage, taking turns on the envs (default: the
     paper's 60; with 60 or more envs, one per env)"""
+    normal_workers: int = 0
+    """sections: this many of the W workers play the task's own starts from the first step, never switching
+    (demo-state resets mixed with the task's own, as Nair et al. 2018 stacked blocks); 0: none"""
 
 
 @dataclass

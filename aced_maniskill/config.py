@@ -38,11 +38,14 @@ def task_defaults(env_id: str, algo: str) -> dict:
     return defaults
 
 
-def curriculum_workers(requested: Optional[int], num_envs: int) -> int:
-    """W: as asked, else the paper's 60, or one per env when there are at least 60 envs."""
-    if requested is not None:
-        return requested
-    return num_envs if num_envs >= PAPER_WORKERS else PAPER_WORKERS
+def curriculum_workers(requested: Optional[int], num_envs: int, normal_workers: int = 0) -> int:
+    """W: as asked, else the paper's 60, or one per env when there are at least 60 envs; more than the
+    --normal-workers among them."""
+    workers = requested if requested is not None else num_envs if num_envs >= PAPER_WORKERS else PAPER_WORKERS
+    if normal_workers >= workers:
+        raise UsageError(f"--normal-workers {normal_workers} would leave none of the {workers} curriculum workers on "
+                         f"demo starts: give fewer than {workers} (or --no-aced for the task's own starts only)")
+    return workers
 
 
 MAX_CUBE_SPAWN = 0.2  # m: the far corners are then ~0.84 m from the Panda's base, at the edge of its 0.855 m reach
@@ -85,6 +88,13 @@ def check_args(args) -> None:
             raise UsageError(f"--brownian-old must be 0 or more, got {args.brownian_old}")
     if curriculum != "sections" and not args.aced:
         raise UsageError(f"--curriculum {curriculum} is a reverse curriculum over the demos: drop --no-aced")
+    normal_workers = getattr(args, "normal_workers", 0)
+    if normal_workers < 0:
+        raise UsageError(f"--normal-workers counts curriculum workers: it must be 0 or more, got {normal_workers}")
+    if normal_workers and (curriculum != "sections" or not args.aced):
+        raise UsageError(f"--normal-workers puts some of ACED's section workers on the task's own starts: it needs "
+                         f"--curriculum sections and ACED on (got --curriculum {curriculum}"
+                         f"{'' if args.aced else ' --no-aced'})")
     if args.threshold is not None and not 0 < args.threshold <= 1:
         raise UsageError(f"--threshold must lie in (0, 1] (returns are 0 or 1), got {args.threshold}")
     spawn = getattr(args, "train_cube_spawn", None)
@@ -109,15 +119,18 @@ def check_args(args) -> None:
 
 
 def reverse_curriculum(curriculum: str, num_envs: int, c_max: int, threshold: float, check_period: int, window: int,
-                       num_workers: int, demos: Optional[DemoSet], step_size: int, brownian: Optional[dict] = None):
-    """The run's reverse curriculum: ACED's sections (Algorithm 1, W workers), RFCL's per-demo frontiers, or
-    reverse curriculum generation from the demos' final states (`brownian`: its settings, and `expand`)."""
+                       num_workers: int, demos: Optional[DemoSet], step_size: int, brownian: Optional[dict] = None,
+                       normal_workers: int = 0):
+    """The run's reverse curriculum: ACED's sections (Algorithm 1, W workers, `normal_workers` of them on the
+    task's own starts throughout), RFCL's per-demo frontiers, or reverse curriculum generation from the
+    demos' final states (`brownian`: its settings, and `expand`)."""
     if curriculum == "per-demo":
         return PerDemoCurriculum([int(n) for n in demos.num_states], num_envs, step_size, window, threshold)
     if curriculum == "brownian":
         goals = demos.states_at(demos.offsets + demos.num_states - 1)
         return BrownianCurriculum(goals, num_envs, **brownian)
-    return CurriculumController(num_envs, c_max, threshold, check_period, window, num_workers=num_workers)
+    return CurriculumController(num_envs, c_max, threshold, check_period, window, num_workers=num_workers,
+                                normal_workers=normal_workers)
 
 
 def brownian_settings(curriculum: str, env_id: str, sim_backend: str, kwargs: dict, horizon: int, noise: float,

@@ -79,10 +79,14 @@ class CurriculumController:
     stage average at least `threshold` moves on: C -> C + 1, or from C_max to normal. Episodes
     from an earlier stage do not count, so every switch is earned by `window` episodes in the
     new stage.
+
+    `normal_workers` of the W workers (the last ones, so that they spread over the envs) play the task's own
+    starts from the first step and never switch: demo-state resets mixed with the task's own, as Nair et
+    al. (2018) trained block stacking. The curriculum ends (`all_normal`) when the other workers finish.
     """
 
     def __init__(self, num_envs: int, c_max: int = 5, threshold: float = 0.9, check_period: int = 120,
-                 window: int = 3, num_workers: Optional[int] = None):
+                 window: int = 3, num_workers: Optional[int] = None, normal_workers: int = 0):
         if c_max < 1:
             raise ValueError(f"C_max must be at least 1, got {c_max}")
         if window < 1 or check_period < 1:
@@ -96,7 +100,10 @@ class CurriculumController:
         self.threshold = threshold
         self.check_period = check_period
         self.window = window
+        if not 0 <= normal_workers < num_workers:
+            raise ValueError(f"normal workers must lie in [0, W), got {normal_workers} of {num_workers}")
         self.stages = np.ones(num_workers, dtype=np.int64)  # per worker
+        self.stages[num_workers - normal_workers:] = NORMAL_STAGE
         self.running = np.arange(num_envs) % num_workers  # worker of each env's current episode
         self.upcoming = self._next_worker(self.running)  # worker of each env's next episode
         self.iteration = 0

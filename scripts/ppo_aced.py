@@ -125,7 +125,7 @@ def resolve_defaults(args: Args) -> Args:
     args.num_steps = args.num_steps or (50 if gpu else 128)
     args.num_eval_envs = args.num_eval_envs or (100 if gpu else 2)
     args.max_grad_norm = args.max_grad_norm or None
-    args.curriculum_workers = curriculum_workers(args.curriculum_workers, args.num_envs)
+    args.curriculum_workers = curriculum_workers(args.curriculum_workers, args.num_envs, args.normal_workers)
     args.run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     return args
 
@@ -286,7 +286,8 @@ def main(args: Args):
                                  args.brownian_noise, args.brownian_new, args.brownian_old, args.r_min, args.r_max,
                                  args.brownian_round_steps, args.seed)
     controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
-                                    args.curriculum_workers, demos, args.reverse_step_size, brownian) if args.aced else None
+                                    args.curriculum_workers, demos, args.reverse_step_size, brownian,
+                                    args.normal_workers) if args.aced else None
     summary = new_summary(asdict(args), preset_record(Args.presets, args.preset), "ppo", demo_path, demos, obs_norm,
                           check_period, eval_envs.task_attr("goal_thresh"))
     global_step, start_iteration, elapsed_before = 0, 1, 0.0

@@ -171,7 +171,7 @@ def resolve_defaults(args: Args) -> Args:
     gpu = args.sim_backend == "gpu"
     args.num_envs = args.num_envs or (256 if gpu else 2)
     args.num_eval_envs = args.num_eval_envs or (100 if gpu else 2)
-    args.curriculum_workers = curriculum_workers(args.curriculum_workers, args.num_envs)
+    args.curriculum_workers = curriculum_workers(args.curriculum_workers, args.num_envs, args.normal_workers)
     args.num_min_q = args.num_min_q or min(2, args.num_q)
     if not 1 <= args.num_min_q <= args.num_q:
         raise UsageError(f"--num-min-q must lie in 1..--num-q ({args.num_q}), got {args.num_min_q}")
@@ -504,7 +504,8 @@ def main(args: Args):
                                  args.brownian_noise, args.brownian_new, args.brownian_old, args.r_min, args.r_max,
                                  args.brownian_round_steps, args.seed)
     controller = reverse_curriculum(args.curriculum, args.num_envs, args.c_max, args.threshold, check_period, args.window,
-                                    args.curriculum_workers, demos, args.reverse_step_size, brownian) if args.aced else None
+                                    args.curriculum_workers, demos, args.reverse_step_size, brownian,
+                                    args.normal_workers) if args.aced else None
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device)
     # The fixed part of every batch: the demo transitions, joined by the curriculum's with --keep-curriculum-replay.
     offline_rb = (demo_buffer(demos.transitions(), (demos.num_states - 1).tolist(), device, episodes=args.her_demos)

@@ -41,6 +41,12 @@ def fails(*args):
      "--resume continues training and --evaluate only evaluates: give one of them"),
     (SAC, ["--demo-ratio", 1.5], "--demo-ratio must lie in [0, 1)"),
     (SAC, ["--utd", 0], "--utd must be positive"),
+    (SAC, ["--normal-workers", -1], "--normal-workers counts curriculum workers: it must be 0 or more, got -1"),
+    (SAC, ["--normal-workers", 60], "--normal-workers 60 would leave none of the 60 curriculum workers on demo starts"),
+    (PPO, ["--normal-workers", 4, "--curriculum-workers", 4], "--normal-workers 4 would leave none of the 4"),
+    (SAC, ["--normal-workers", 5, "--curriculum", "per-demo"], "--normal-workers puts some of ACED's section workers on "
+     "the task's own starts: it needs --curriculum sections and ACED on (got --curriculum per-demo)"),
+    (PPO, ["--normal-workers", 5, "--no-aced"], "it needs --curriculum sections and ACED on (got --curriculum sections --no-aced)"),
     (GEN, ["--env-id", "NoSuchTask-v1"], "no plan for NoSuchTask-v1"),
     (GEN, ["--num-demos", 0], "--num-demos must be at least 1, got 0"),
 ])

@@ -216,3 +216,24 @@ def test_all_workers_state_survives_a_checkpoint():
     assert ctrl.state_dict() == other.state_dict() and len(ctrl.switch_log) > 0
     with pytest.raises(ValueError, match="num_workers=12"):
         CurriculumController(num_envs=2, c_max=5, num_workers=60).load_state_dict(state)
+
+
+
+def test_normal_workers_play_the_task_starts_from_the_first_step_and_never_switch():
+    # W = 6 over 2 envs, the last 2 workers normal: env 0 runs workers 0, 2, 4 in turn, env 1 runs 1, 3, 5.
+    ctrl = CurriculumController(num_envs=2, c_max=2, threshold=0.5, check_period=1, window=1, num_workers=6,
+                                normal_workers=2)
+    assert ctrl.stages.tolist() == [1, 1, 1, 1, NORMAL_STAGE, NORMAL_STAGE]
+    assert ctrl.stage_counts() == {0: 2, 1: 4, 2: 0} and not ctrl.all_normal
+    played = []  # (worker, stage) of each episode
+    for _ in range(6):  # every worker succeeds twice: the curriculum ones pass stage 1, then 2
+        for env in (0, 1):
+            worker = int(ctrl.running[env])
+            played.append((worker, int(ctrl.stages[worker])))
+            ctrl.record_episode(env, 1.0, ctrl.stages[worker])
+        ctrl.end_iteration()
+    assert {stage for worker, stage in played if worker >= 4} == {NORMAL_STAGE}
+    assert {stage for worker, stage in played if worker < 4} == {1, 2}
+    assert ctrl.all_normal and sorted({w for _, w, _, _ in ctrl.switch_log}) == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="normal workers must lie in"):
+        CurriculumController(num_envs=2, num_workers=6, normal_workers=6)

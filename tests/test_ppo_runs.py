@@ -170,14 +170,18 @@ def test_plain_ppo_reads_no_demos_and_normalises_by_its_own_rollouts(tmp_path):
 
 @pytest.mark.parametrize("variant", ["--no-aced", "--no-bc"])
 def test_variants_use_what_they_say(variant, pick_demos, tmp_path):
+    # ACED without BC also mixes in the task's own starts: of W = 2 workers over 2 envs, --normal-workers 1
+    # puts env 1 on normal resets from the first episode.
+    mixed = ["--normal-workers", 1] if variant == "--no-bc" else []
     train("ppo_aced", variant, "--demo-path", pick_demos[0], "--runs-dir", tmp_path, "--run-name", "v",
-          *SMOKE, "--total-timesteps", 128, "--curriculum-workers", 2)
+          *SMOKE, "--total-timesteps", 128, "--curriculum-workers", 2, *mixed)
     summary = json.loads((tmp_path / "v" / "summary.json").read_text())
     if variant == "--no-aced":  # BC + RL: BC ran, every episode is a normal one, no curriculum at all
         assert summary["bc"] is not None and set(summary["episodes_per_stage"]) <= {"0"}
         assert summary["switches"] == [] and summary["final_stages"] == {}
     else:  # ACED without BC: no warm start, episodes start from the demos
-        assert summary["bc"] is None and "1" in summary["episodes_per_stage"]
+        episodes = summary["episodes_per_stage"]  # env 1: one 50-step episode from the task's start in its 64 steps
+        assert summary["bc"] is None and episodes.get("0") == 1 and "1" in episodes, episodes
         assert summary["obs_normalization"] == "demos"
 
 

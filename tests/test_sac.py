@@ -127,11 +127,16 @@ def test_smoke_run_writes_logs_checkpoint_summary(sac_pick_run):
 def test_smoke_runs_of_each_algorithm_and_task(algo, which, pick_demos, stack_demos, tmp_path):
     path = (pick_demos if which == "pick" else stack_demos)[0]
     env_id = "PickCubeBinary-v1" if which == "pick" else "StackCubeBinary-v1"
+    # DDPG on PickCube also mixes in the task's own starts: of W = 2 workers over 2 envs, --normal-workers 1
+    # puts env 1 on normal resets from the first episode: two 50-step episodes from the task's starts in its 128 steps.
+    mixed = ["--curriculum-workers", 2, "--normal-workers", 1] if which == "pick" else []
     train("sac_aced", "--algo", algo, "--env-id", env_id, "--demo-path", path, "--runs-dir", tmp_path,
           "--run-name", "run", *SMOKE, "--steps-per-iteration", 128, "--eval-every", 1, "--learning-starts", 128,
-          "--total-timesteps", 256)
+          "--total-timesteps", 256, *mixed)
     run = tmp_path / "run"
     check_smoke_run(run, algo, 256, 128)
+    episodes = json.loads((run / "summary.json").read_text())["episodes_per_stage"]
+    assert (episodes.get("0") == 2 and "1" in episodes) if mixed else "0" not in episodes, episodes
     if (algo, which) == ("sac", "stack"):
         # --evaluate rebuilds the policy from the checkpoint's settings (algo, env, --hidden 32 32) and
         # starts --eval-stages from its demos and C_max 3, none of it repeated on the command line.
@@ -245,3 +250,4 @@ def test_resume_flags_given_at_their_default_still_count(sac_pick_run):
     assert off.save_buffer is False and kept.save_buffer is True and kept.total_timesteps == 512
     assert kept.hidden == (32, 32) and kept.c_max == 3 and kept.run_name is None  # a fresh folder unless named
     assert "--num-envs 3 differs from the checkpoint's 2" in usage_error("sac_aced", "--resume", ckpt, "--num-envs", 3)
+
