@@ -218,7 +218,6 @@ def test_all_workers_state_survives_a_checkpoint():
         CurriculumController(num_envs=2, c_max=5, num_workers=60).load_state_dict(state)
 
 
-
 def test_normal_workers_play_the_task_starts_from_the_first_step_and_never_switch():
     # W = 6 over 2 envs, the last 2 workers normal: env 0 runs workers 0, 2, 4 in turn, env 1 runs 1, 3, 5.
     ctrl = CurriculumController(num_envs=2, c_max=2, threshold=0.5, check_period=1, window=1, num_workers=6,

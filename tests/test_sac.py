@@ -250,4 +250,3 @@ def test_resume_flags_given_at_their_default_still_count(sac_pick_run):
     assert off.save_buffer is False and kept.save_buffer is True and kept.total_timesteps == 512
     assert kept.hidden == (32, 32) and kept.c_max == 3 and kept.run_name is None  # a fresh folder unless named
     assert "--num-envs 3 differs from the checkpoint's 2" in usage_error("sac_aced", "--resume", ckpt, "--num-envs", 3)
-
